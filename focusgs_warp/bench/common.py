@@ -1,0 +1,93 @@
+"""Timing and reporting shared by every ``focusgs bench`` subcommand.
+
+Times are medians over ``repeats`` runs after ``warmup`` runs. On CUDA each run is bracketed by
+``torch.cuda.synchronize`` so the wall clock covers the GPU work; on CPU Warp launches are
+synchronous. Every result row records the device name (the GPU's product name on CUDA).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+
+import torch
+
+
+def device_name(device: torch.device | str) -> str:
+    """Human-readable name of the device: the GPU's product name, or the CPU's and its core count."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"CPU {platform.processor() or platform.machine()} ({os.cpu_count()} cores)"
+
+
+def synchronize(device: torch.device | str) -> None:
+    device = torch.device(device)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_median_ms(fn: Callable[[], object], *, device, warmup: int = 2, repeats: int = 5) -> dict:
+    """Median/min/max wall time of ``fn()`` in milliseconds (synchronised on CUDA)."""
+    for _ in range(warmup):
+        fn()
+    synchronize(device)
+    samples = []
+    for _ in range(repeats):
+        synchronize(device)
+        start = time.perf_counter()
+        fn()
+        synchronize(device)
+        samples.append((time.perf_counter() - start) * 1e3)
+    return {"median_ms": statistics.median(samples), "min_ms": min(samples), "max_ms": max(samples),
+            "repeats": repeats}
+
+
+def print_table(rows: Sequence[dict], columns: Sequence[str]) -> str:
+    """Print rows as a markdown table (only ``columns``, in that order) and return the text."""
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.3f}" if abs(v) < 1e4 else f"{v:.4g}"
+        return "" if v is None else str(v)
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for row in rows:
+        lines.append("| " + " | ".join(fmt(row.get(c)) for c in columns) + " |")
+    text = "\n".join(lines)
+    print(text)
+    return text
+
+
+def write_json(path: str, payload: dict) -> None:
+    """Write ``payload`` as JSON atomically (temp file in the same folder, then rename)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".json")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(payload, f, indent=2)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def environment() -> dict:
+    """Versions that a benchmark result depends on."""
+    import numpy
+    import warp
+
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "warp": warp.__version__,
+        "numpy": numpy.__version__,
+        "cuda_available": torch.cuda.is_available(),
+        "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "cpu_threads": torch.get_num_threads(),
+    }

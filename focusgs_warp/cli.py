@@ -1,0 +1,46 @@
+"""The ``focusgs`` command line: ``focusgs <command> [<sub>] ...``.
+
+Each command lives in its own module, imported only when that command runs, so ``focusgs --help``
+stays fast. A command module defines ``add_arguments(parser)`` and ``main(args) -> int``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# group -> {subcommand: (module, one-line help)}; a group whose dict has the key "" takes no subcommand.
+COMMANDS: dict[str, dict[str, tuple[str, str]]] = {
+    "bench": {
+        "raster": ("focusgs_warp.bench.raster", "rasterizer forward/backward medians (Warp vs gsplat)"),
+    },
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="focusgs", description="FocusGS with NVIDIA Warp kernels")
+    groups = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for group, subs in COMMANDS.items():
+        if "" in subs:
+            module, help_text = subs[""]
+            sub = groups.add_parser(group, help=help_text)
+            sub.set_defaults(_module=module)
+            importlib.import_module(module).add_arguments(sub)
+            continue
+        gp = groups.add_parser(group, help=f"{group} commands")
+        choices = gp.add_subparsers(dest="subcommand", required=True, metavar="NAME")
+        for name, (module, help_text) in subs.items():
+            sub = choices.add_parser(name, help=help_text)
+            sub.set_defaults(_module=module)
+            importlib.import_module(module).add_arguments(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(importlib.import_module(args._module).main(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
