@@ -1,0 +1,128 @@
+"""Uncertainty-aware query sampling (paper "Uncertainty-Aware Query Sampling").
+
+Exactly ``n_queries`` points ``p ~ U(O_3d)``: the union of segments is treated as a disjoint union (overlaps
+are not merged), so a segment is chosen with probability ``length / total length`` and the point is uniform
+on it. Implementation: a float64 CDF of the world lengths (``torch.cumsum``, O(S)), then one Warp thread per
+query doing a binary search (O(N_q log S)); the work per query and the output size do not depend on the mask.
+
+Reproducibility: the ``2 * n_queries`` uniforms (float64) are always drawn on the CPU from ``generator`` (a CPU
+``torch.Generator``; ``None`` uses torch's default CPU generator) and then moved to the segments' device, so
+one seed gives the same draws on CPU and CUDA. The segment choices then agree except when a draw falls within
+float64 rounding of a CDF boundary (CUDA's cumsum may round differently), and positions agree to float32
+rounding.
+
+Empty mask: when ``segments`` has no segment, ``fallback`` is used instead (a :class:`RaySegments`, or a
+zero-argument callable returning one, evaluated only then, e.g.
+``lambda: lift_segments(depth, torch.ones_like(mask), Ks, viewmats)`` = every valid pixel's segment). The result
+says so in ``used_fallback``. With no usable fallback an empty input raises ValueError.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from focusgs_warp.checks import check_positive_int
+from focusgs_warp.ops.lifting import RaySegments
+from focusgs_warp.runtime import init, stream_scope
+
+
+@dataclass(frozen=True)
+class QuerySamples:
+    """Result of :func:`sample_queries`.
+
+    Attributes:
+        positions: ``[Q, 3]`` float32 world points, metres.
+        segment_index: ``[Q]`` int64 row of ``segments`` each point lies on.
+        t: ``[Q]`` float32 in [0, 1] (float32 rounding can reach 1): ``positions = p0 + t (p1 - p0)`` of that segment.
+        segments: the :class:`RaySegments` actually sampled (the fallback's when ``used_fallback``).
+        used_fallback: True when the input had no segment and ``fallback`` was sampled instead.
+    """
+
+    positions: torch.Tensor
+    segment_index: torch.Tensor
+    t: torch.Tensor
+    segments: RaySegments
+    used_fallback: bool
+
+    @property
+    def view_index(self) -> torch.Tensor:
+        """``[Q]`` int64 source view of each query."""
+        return self.segments.view_index[self.segment_index]
+
+
+def draw_uniforms(n_queries: int, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(u_segment, u_position)``: two ``[n_queries]`` float64 CPU tensors in [0, 1) from ``generator``."""
+    if generator is not None:
+        if not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator: expected a torch.Generator or None, got {type(generator).__name__}")
+        if generator.device.type != "cpu":
+            raise ValueError(f"generator: expected a CPU generator (draws are made on the CPU so seeds "
+                             f"reproduce across devices), got one on {generator.device}")
+    u = torch.rand(2, n_queries, dtype=torch.float64, generator=generator)
+    return u[0], u[1]
+
+
+def _resolve(segments, fallback) -> tuple[RaySegments, bool]:
+    if not isinstance(segments, RaySegments):
+        raise TypeError(f"segments: expected RaySegments, got {type(segments).__name__}")
+    if segments.count > 0:
+        return segments, False
+    if fallback is None:
+        raise ValueError("segments: no segment to sample (empty mask) and no fallback given; pass "
+                         "fallback=RaySegments or a callable returning one (e.g. all valid pixels lifted)")
+    if callable(fallback) and not isinstance(fallback, RaySegments):
+        fallback = fallback()
+    if not isinstance(fallback, RaySegments):
+        raise TypeError(f"fallback: expected RaySegments or a callable returning it, got {type(fallback).__name__}")
+    if fallback.count == 0:
+        raise ValueError("fallback: has no segment either (no pixel with valid depth); nothing to sample")
+    return fallback, True
+
+
+def sample_queries(
+    segments: RaySegments,
+    n_queries: int,
+    *,
+    generator: torch.Generator | None = None,
+    fallback: RaySegments | Callable[[], RaySegments] | None = None,
+) -> QuerySamples:
+    """Draw exactly ``n_queries`` points uniformly over the union of ``segments`` (module docstring).
+
+    Args:
+        segments: from :func:`focusgs_warp.ops.lifting.lift_segments`.
+        n_queries: N_q >= 1.
+        generator: CPU ``torch.Generator`` (or None for torch's default CPU generator).
+        fallback: sampled instead when ``segments`` is empty (RaySegments or a callable returning one).
+
+    Returns:
+        :class:`QuerySamples` on the segments' device.
+    """
+    check_positive_int("n_queries", n_queries, minimum=1)
+    u_segment, u_position = draw_uniforms(n_queries, generator)
+    source, used_fallback = _resolve(segments, fallback)
+    device = source.p0.device
+    lengths = source.lengths()
+    cdf = torch.cumsum(lengths, 0)
+    if not bool(torch.isfinite(cdf[-1])) or float(cdf[-1]) <= 0.0:
+        raise ValueError(f"segments: total length must be finite and > 0, got {float(cdf[-1])}")
+    positions = torch.empty(n_queries, 3, dtype=torch.float32, device=device)
+    segment_index = torch.empty(n_queries, dtype=torch.int32, device=device)
+    t = torch.empty(n_queries, dtype=torch.float32, device=device)
+    init()
+    import warp as wp
+
+    from focusgs_warp.kernels import lifting as k
+
+    def view(x, dtype=None):
+        return wp.from_torch(x.contiguous(), dtype=dtype, requires_grad=False)
+
+    u_segment, u_position = u_segment.to(device), u_position.to(device)
+    p0, p1 = source.p0.contiguous(), source.p1.contiguous()
+    with stream_scope(device):
+        k.lift_sample_launch(view(cdf), view(p0, wp.vec3), view(p1, wp.vec3), view(u_segment),
+                             view(u_position), view(positions, wp.vec3), view(segment_index), view(t))
+    return QuerySamples(positions=positions, segment_index=segment_index.long(), t=t, segments=source,
+                        used_fallback=used_fallback)
