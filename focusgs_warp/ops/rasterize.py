@@ -105,14 +105,16 @@ def rasterize(
 
     from focusgs_warp.ops import _raster_impl as impl
 
-    means2d, conics, depths, extents = impl.Project.apply(
+    means2d_flat, conics, depths, extents = impl.Project.apply(
         means, quats, scales, opacities, viewmats, Ks, width, height, near, far, eps2d)
+    # [V, N, 2] is the tensor compositing consumes, so its retained .grad is the full screen-space gradient
+    means2d = means2d_flat.view(v, n, 2)
     image_view = torch.arange(v, device=means.device, dtype=torch.int32).repeat(len(ranges))
     image_range = torch.tensor(ranges, dtype=torch.int32, device=means.device).repeat_interleave(v, dim=0)
-    binning = impl.bin_tiles(means2d.detach(), extents, depths.detach(), image_view, image_range, n,
+    binning = impl.bin_tiles(means2d_flat.detach(), extents, depths.detach(), image_view, image_range, n,
                              width, height)
     rgb, depth, alpha = impl.Composite.apply(
-        means2d, conics, depths, opacities, colors, backgrounds.repeat(len(ranges), 1), binning, width, height)
+        means2d.reshape(v * n, 2), conics, depths, opacities, colors, backgrounds.repeat(len(ranges), 1), binning, width, height)
 
     lead = (len(ranges), v) if gaussian_ranges is not None else (v,)
     rgb = rgb.reshape(*lead, height, width, 3)
@@ -123,7 +125,7 @@ def rasterize(
         depth=depth,
         alpha=alpha,
         expected_depth=depth / alpha.clamp_min(1e-10),
-        means2d=means2d.reshape(v, n, 2),
+        means2d=means2d,
         depths=depths.reshape(v, n),
         radii=torch.ceil(extents.reshape(v, n, 2)).to(torch.int32) * (binning.visible.reshape(v, n, 1)),
         n_intersections=binning.counts_per_image.reshape(lead),
