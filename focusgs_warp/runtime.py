@@ -15,13 +15,13 @@ _initialised = False
 
 
 def init() -> None:
-    """Initialise Warp once per process (quiet; kernel cache from ``WARP_CACHE_PATH`` if set)."""
+    """Initialise Warp once per process (warnings only; kernel cache from ``WARP_CACHE_PATH`` if set)."""
     global _initialised
     if _initialised:
         return
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING  # no banner or per-module load lines
     cache = os.environ.get("WARP_CACHE_PATH")
     if cache:
         wp.config.kernel_cache_dir = cache

@@ -1,0 +1,171 @@
+"""``focusgs bench raster``: forward and backward medians of the Warp rasterizer (and gsplat on CUDA).
+
+Cases (random Gaussians in a 60 x 60 x 6 m box around a surround rig, as the GPU reference timings):
+  a. 597,600 Gaussians x 18 views at 400x224 (FocusGS at nuScenes resolution: 537,600 + 60k)
+  b. 2,307,072 Gaussians x 18 views at 400x224 (Omni-Scene's count)
+  c. 1,000,000 Gaussians x 1 view at 1920x1080
+On CPU the Gaussian counts are divided by ``--cpu-scale`` (default 100) and the table says so.
+Forward = the full ``rasterize`` call (projection, binning, compositing), RGB + expected depth;
+backward = ``(rgb.sum() + expected_depth.sum()).backward()`` after an untimed forward.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+CASES = {
+    "a": dict(n=597_600, views=18, width=400, height=224),
+    "b": dict(n=2_307_072, views=18, width=400, height=224),
+    "c": dict(n=1_000_000, views=1, width=1920, height=1080),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--device", default=None, help="cpu or cuda[:i] (default: cuda if available)")
+    parser.add_argument("--cases", default="abc", help="which cases to run, e.g. 'ab'")
+    parser.add_argument("--cpu-scale", type=int, default=100, help="divide Gaussian counts by this on CPU")
+    parser.add_argument("--repeats", type=int, default=None, help="timed runs per case (default 20 GPU, 3 CPU)")
+    parser.add_argument("--no-gsplat", action="store_true", help="skip the gsplat comparison")
+    parser.add_argument("--out", default="bench_results/raster.json", help="JSON output path")
+
+
+def surround_viewmats(views: int, *, dtype, device):
+    """World-to-camera matrices of a 6-camera surround rig at 3 positions along +y (z up)."""
+    import torch
+
+    from focusgs_warp.geometry import look_at_viewmat
+
+    yaws = [0.0, -55.0, 55.0, 180.0, 110.0, -110.0]
+    mats = []
+    for i in range(views):
+        frame, cam = divmod(i, 6)
+        y0 = (frame - 1) * 1.6 if views > 6 else 0.0
+        yaw = math.radians(yaws[cam])
+        eye = (0.0, y0, 1.5)
+        target = (math.sin(-yaw) * 10.0, y0 + math.cos(yaw) * 10.0, 1.5)
+        mats.append(look_at_viewmat(eye, target, dtype=dtype))
+    return torch.stack(mats).to(device)
+
+
+def random_scene(n: int, views: int, width: int, height: int, *, device, seed: int = 0):
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    means = (torch.rand(n, 3, generator=g) - 0.5) * torch.tensor([60.0, 60.0, 6.0]) + torch.tensor([0, 0, 1.5])
+    scene = dict(
+        means=means,
+        quats=torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1),
+        scales=torch.exp(torch.randn(n, 3, generator=g) * 0.5 - 2.5),  # median ~8 cm
+        opacities=torch.rand(n, generator=g) * 0.9 + 0.05,
+        colors=torch.rand(n, 3, generator=g),
+    )
+    scene = {k: v.to(device) for k, v in scene.items()}
+    f = 0.79 * width  # ~65 deg horizontal field of view, like nuScenes' side cameras
+    K = torch.tensor([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]], device=device)
+    scene["viewmats"] = surround_viewmats(views, dtype=torch.float32, device=device)
+    scene["Ks"] = K.repeat(views, 1, 1)
+    return scene
+
+
+def _time_ours(scene, width, height, device, repeats):
+    from focusgs_warp.bench.common import time_median_ms
+    from focusgs_warp.ops import rasterize
+
+    def fwd():
+        return rasterize(**scene, width=width, height=height, check_finite=False)
+
+    params = {k: scene[k].clone().requires_grad_(True) for k in ("means", "quats", "scales", "opacities", "colors")}
+
+    def bwd_setup():
+        out = rasterize(**{**scene, **params}, width=width, height=height, check_finite=False)
+        return out.rgb.sum() + out.expected_depth.sum()
+
+    forward = time_median_ms(fwd, device=device, repeats=repeats)
+    backward = _time_backward(bwd_setup, device, repeats)
+    out = fwd()
+    return forward, backward, int(out.n_intersections.sum())
+
+
+def _time_backward(setup, device, repeats):
+    """Median of backward() alone: each loss is built untimed, then its backward is timed."""
+    import statistics
+    import time
+
+    from focusgs_warp.bench.common import synchronize
+
+    samples = []
+    for i in range(repeats + 2):
+        loss = setup()
+        synchronize(device)
+        start = time.perf_counter()
+        loss.backward()
+        synchronize(device)
+        if i >= 2:
+            samples.append((time.perf_counter() - start) * 1e3)
+    return {"median_ms": statistics.median(samples), "min_ms": min(samples), "max_ms": max(samples),
+            "repeats": repeats}
+
+
+def _time_gsplat(scene, width, height, device, repeats):
+    import gsplat
+
+    from focusgs_warp.bench.common import time_median_ms
+
+    def fwd():
+        return gsplat.rasterization(**scene, width=width, height=height, render_mode="RGB+ED", packed=False)
+
+    params = {k: scene[k].clone().requires_grad_(True) for k in ("means", "quats", "scales", "opacities", "colors")}
+
+    def bwd_setup():
+        colors, _, _ = gsplat.rasterization(**{**scene, **params}, width=width, height=height,
+                                            render_mode="RGB+ED", packed=False)
+        return colors.sum()
+
+    return time_median_ms(fwd, device=device, repeats=repeats), _time_backward(bwd_setup, device, repeats)
+
+
+def main(args) -> int:
+    import torch
+
+    from focusgs_warp.bench.common import device_name, environment, print_table, write_json
+
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    on_gpu = device.type == "cuda"
+    repeats = args.repeats or (20 if on_gpu else 3)
+    use_gsplat = on_gpu and not args.no_gsplat and _gsplat_available()
+    rows = []
+    for name in args.cases:
+        case = dict(CASES[name])
+        scale = 1 if on_gpu else args.cpu_scale
+        n = case["n"] // scale
+        scene = random_scene(n, case["views"], case["width"], case["height"], device=device)
+        fwd, bwd, n_isect = _time_ours(scene, case["width"], case["height"], device, repeats)
+        row = dict(case=name, gaussians=n, views=case["views"], size=f"{case['width']}x{case['height']}",
+                   scaled_down_by=scale, intersections=n_isect, fwd_ms=fwd["median_ms"], bwd_ms=bwd["median_ms"])
+        if use_gsplat:
+            gf, gb = _time_gsplat(scene, case["width"], case["height"], device, repeats)
+            row.update(gsplat_fwd_ms=gf["median_ms"], gsplat_bwd_ms=gb["median_ms"],
+                       fwd_ratio=fwd["median_ms"] / gf["median_ms"], bwd_ratio=bwd["median_ms"] / gb["median_ms"])
+        rows.append(row)
+        del scene
+        if on_gpu:
+            torch.cuda.empty_cache()
+    print(f"focusgs bench raster on {device_name(device)}; medians of {repeats} runs"
+          + ("" if on_gpu else f"; CPU: Gaussian counts divided by {args.cpu_scale}"))
+    cols = ["case", "gaussians", "views", "size", "intersections", "fwd_ms", "bwd_ms"]
+    if use_gsplat:
+        cols += ["gsplat_fwd_ms", "gsplat_bwd_ms", "fwd_ratio", "bwd_ratio"]
+    print_table(rows, cols)
+    write_json(args.out, {"benchmark": "raster", "device": device_name(device), "environment": environment(),
+                          "rows": rows})
+    return 0
+
+
+def _gsplat_available() -> bool:
+    try:
+        import gsplat  # noqa: F401
+    except Exception as exc:  # gsplat builds its CUDA extension on import; any failure means "absent"
+        print(f"gsplat not available ({type(exc).__name__}: {exc}); timing ours only")
+        return False
+    return True
