@@ -80,6 +80,7 @@ def ambiguity_mask(
     tau_g = check_finite_float("tau_g", tau_g, minimum=0.0)
     check_kernel_size(kernel_size)
     lo, hi = _check_depth_range(depth_range)
+    depth = depth.contiguous()
     grad_mag = torch.empty_like(depth)
     boundary = torch.empty(depth.shape, dtype=torch.bool, device=depth.device)
     if depth.numel() == 0:
@@ -87,7 +88,6 @@ def ambiguity_mask(
     init()
     from focusgs_warp.kernels import ambiguity as k
 
-    depth = depth.contiguous()
     with stream_scope(depth.device):
         k.ambiguity_gradient_launch(_wp(depth), lo, hi, tau_g, _wp(grad_mag), _wp(boundary))
     mask = dilate_mask(boundary, kernel_size=kernel_size) if kernel_size > 1 else boundary.clone()

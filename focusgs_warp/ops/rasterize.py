@@ -140,7 +140,7 @@ def _validate(means, quats, scales, opacities, colors, viewmats, Ks, check_finit
     shapes = dict(means=("N", 3), quats=("N", 4), scales=("N", 3), opacities=("N",), colors=("N", 3),
                   viewmats=("V", 4, 4), Ks=("V", 3, 3))
     for name, t in args.items():
-        check_tensor(name, t, shapes[name], dims=dims, dtype=floats, finite=check_finite)
+        check_tensor(name, t, shapes[name], dims=dims, dtype=floats)
     dtypes = {name: t.dtype for name, t in args.items()}
     if len(set(dtypes.values())) > 1:
         listing = ", ".join(f"{k}={str(d).replace('torch.', '')}" for k, d in dtypes.items())
@@ -150,6 +150,12 @@ def _validate(means, quats, scales, opacities, colors, viewmats, Ks, check_finit
         raise ValueError(f"means: expected a CPU or CUDA tensor, got device {device}")
     if dims["V"] == 0:
         raise ValueError("viewmats: expected at least one view, got V=0")
+    if check_finite:
+        # one reduction and one host read for all inputs (a single sync on CUDA)
+        finite = torch.stack([torch.isfinite(t).all() for t in args.values()]).tolist()
+        for name, ok in zip(args, finite):
+            if not ok:
+                raise ValueError(f"{name}: contains NaN or inf values")
     return dims
 
 

@@ -41,8 +41,8 @@ class VoxelGeometry:
     ``point_to_voxel [Q]`` int32; ``counts [M]`` int32 queries per voxel; ``voxel_start [M+1]`` int32 CSR
     offsets into ``sorted_points [Q]`` int32 (query ids grouped by voxel, ascending within a voxel);
     ``table_keys [T]`` int64 / ``table_values [T]`` int32 the hash table (T a power of two >= 2M);
-    ``neighbours`` maps kernel size K to ``nbr [M, K^3]`` int32 (-1 = empty). ``voxel_size`` in metres,
-    ``origin`` (x, y, z) in metres.
+    ``neighbours`` maps kernel size K to ``nbr [M, K^3]`` int32 (-1 = empty) and ``neighbours_t`` to its
+    transpose ``[K^3, M]`` (tiled kernels). ``voxel_size`` in metres, ``origin`` (x, y, z) in metres.
     """
 
     voxel_size: float
@@ -55,6 +55,7 @@ class VoxelGeometry:
     table_keys: torch.Tensor
     table_values: torch.Tensor
     neighbours: dict[int, torch.Tensor] = field(default_factory=dict)
+    neighbours_t: dict[int, torch.Tensor] = field(default_factory=dict)
 
     @property
     def num_points(self) -> int:
@@ -83,6 +84,12 @@ class VoxelGeometry:
                 nbr = sg.neighbour_table(coords, table, kernel_size=kernel_size)
                 self.neighbours[kernel_size] = wp.to_torch(nbr, requires_grad=False)
         return self.neighbours[kernel_size]
+
+    def nbr_t(self, kernel_size: int) -> torch.Tensor:
+        """Transposed neighbour table ``[K^3, M]`` (contiguous rows per offset, for the tiled kernels), cached."""
+        if kernel_size not in self.neighbours_t:
+            self.neighbours_t[kernel_size] = self.nbr(kernel_size).t().contiguous()
+        return self.neighbours_t[kernel_size]
 
 
 def _wp(t: torch.Tensor):
@@ -217,18 +224,39 @@ class _Unpool(torch.autograd.Function):
         return adj, None, None, None
 
 
+ALGOS = ("auto", "simt", "tile")
+
+
+def _use_tiles(algo: str, c_in: int, c_out: int, dtype: torch.dtype) -> bool:
+    """Tiled implicit GEMM when asked, or on "auto" when channels are multiples of 8 and >= 16."""
+    import warp as wp
+
+    from focusgs_warp.kernels import sparse_conv as sc
+
+    wdt = wp.float32 if dtype == torch.float32 else wp.float64
+    fits = sc.tile_shape(c_in, wdt) is not None and sc.tile_shape(c_out, wdt) is not None
+    if algo == "tile" and not fits:
+        raise ValueError(f"algo: 'tile' needs channel counts divisible by 8, got C_in={c_in}, C_out={c_out}")
+    return algo == "tile" or (algo == "auto" and fits and min(c_in, c_out) >= 16)
+
+
 class _SubmConv(torch.autograd.Function):
-    """Voxel features [M, C_in] -> [M, C_out] through nbr [M, K^3]."""
+    """Voxel features [M, C_in] -> [M, C_out] through the geometry's neighbour table."""
 
     @staticmethod
-    def forward(ctx, x, weight, bias, nbr):
+    def forward(ctx, x, weight, bias, geometry, kernel_size, tiles):
         from focusgs_warp.kernels import sparse_conv as sc
 
+        nbr = geometry.nbr_t(kernel_size) if tiles else geometry.nbr(kernel_size)
         ctx.save_for_backward(x, weight, nbr)
-        ctx.has_bias = bias is not None
+        ctx.has_bias, ctx.tiles = bias is not None, tiles
         y = x.new_empty(x.shape[0], weight.shape[2])
         with stream_scope(x.device):
-            sc.conv_forward(_wp(x), _wp(nbr), _wp(weight), None if bias is None else _wp(bias), _wp(y))
+            if tiles:
+                b2 = (bias if bias is not None else x.new_zeros(weight.shape[2])).reshape(1, -1)
+                sc.conv_forward_tiled(_wp(x), _wp(nbr), _wp(weight), _wp(b2), _wp(y))
+            else:
+                sc.conv_forward(_wp(x), _wp(nbr), _wp(weight), None if bias is None else _wp(bias), _wp(y))
         return y
 
     @staticmethod
@@ -241,15 +269,20 @@ class _SubmConv(torch.autograd.Function):
         with stream_scope(x.device):
             if ctx.needs_input_grad[0]:
                 adj_x = torch.empty_like(x)
-                weight_t = weight.detach().flip(0).transpose(1, 2).contiguous()
-                sc.conv_input_grad(_wp(adj_y), _wp(nbr), _wp(weight_t), _wp(adj_x))
+                weight_t = weight.detach().flip(0).transpose(1, 2).contiguous()  # mirrored offsets, W^T
+                if ctx.tiles:
+                    zeros = x.new_zeros(1, x.shape[1])
+                    sc.conv_forward_tiled(_wp(adj_y), _wp(nbr), _wp(weight_t), _wp(zeros), _wp(adj_x))
+                else:
+                    sc.conv_input_grad(_wp(adj_y), _wp(nbr), _wp(weight_t), _wp(adj_x))
             if ctx.needs_input_grad[1]:
                 adj_w = torch.empty_like(weight)
-                sc.conv_weight_grad(_wp(x), _wp(adj_y), _wp(nbr), _wp(adj_w))
+                grad_fn = sc.conv_weight_grad_tiled if ctx.tiles else sc.conv_weight_grad
+                grad_fn(_wp(x), _wp(adj_y), _wp(nbr), _wp(adj_w))
             if ctx.has_bias and ctx.needs_input_grad[2]:
                 adj_b = adj_y.new_empty(weight.shape[2])
                 sc.conv_bias_grad(_wp(adj_y), _wp(adj_b))
-        return adj_x, adj_w, adj_b, None
+        return adj_x, adj_w, adj_b, None, None, None
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -293,20 +326,28 @@ def voxel_unpool(geometry: VoxelGeometry, voxel_features: torch.Tensor) -> torch
 
 
 def sparse_conv3d_voxels(geometry: VoxelGeometry, voxel_features: torch.Tensor, weight: torch.Tensor,
-                         bias: torch.Tensor | None = None) -> torch.Tensor:
-    """Submanifold conv of ``voxel_features [M, C_in]`` -> ``[M, C_out]``; ``weight [K^3, C_in, C_out]``."""
+                         bias: torch.Tensor | None = None, *, algo: str = "auto") -> torch.Tensor:
+    """Submanifold conv of ``voxel_features [M, C_in]`` -> ``[M, C_out]``; ``weight [K^3, C_in, C_out]``.
+
+    ``algo``: "simt" (one thread per output element), "tile" (tiled implicit GEMM, channels divisible by 8)
+    or "auto" (tile when channels are multiples of 8 and >= 16). Both are exact fp32/fp64 and deterministic.
+    """
     k = _check_conv_args(_check_geometry(geometry), voxel_features, weight, bias, rows="voxel_features",
                          count=geometry.num_voxels)
+    if algo not in ALGOS:
+        raise ValueError(f"algo: expected one of {ALGOS}, got {algo!r}")
+    tiles = _use_tiles(algo, weight.shape[1], weight.shape[2], weight.dtype)
     init()
     return _SubmConv.apply(voxel_features.contiguous(), weight.contiguous(),
-                           None if bias is None else bias.contiguous(), geometry.nbr(k))
+                           None if bias is None else bias.contiguous(), geometry, k, tiles)
 
 
 def sparse_conv3d(geometry: VoxelGeometry, features: torch.Tensor, weight: torch.Tensor,
-                  bias: torch.Tensor | None = None) -> torch.Tensor:
+                  bias: torch.Tensor | None = None, *, algo: str = "auto") -> torch.Tensor:
     """Query-level submanifold conv: mean-pool ``features [Q, C_in]`` per voxel, convolve, gather -> ``[Q, C_out]``."""
     _check_conv_args(_check_geometry(geometry), features, weight, bias, rows="features", count=geometry.num_points)
-    return voxel_unpool(geometry, sparse_conv3d_voxels(geometry, voxel_pool(geometry, features), weight, bias))
+    pooled = voxel_pool(geometry, features)
+    return voxel_unpool(geometry, sparse_conv3d_voxels(geometry, pooled, weight, bias, algo=algo))
 
 
 class SparseConv3d(nn.Module):
