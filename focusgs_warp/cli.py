@@ -15,6 +15,7 @@ COMMANDS: dict[str, dict[str, tuple[str, str]]] = {
     "bench": {
         "raster": ("focusgs_warp.bench.raster", "rasterizer forward/backward medians (Warp vs gsplat)"),
     },
+    "export": {"": ("focusgs_warp.io.cli_export", "convert Gaussians between INRIA PLY and OpenUSD")},
 }
 
 
