@@ -16,6 +16,12 @@ COMMANDS: dict[str, dict[str, tuple[str, str]]] = {
         "raster": ("focusgs_warp.bench.raster", "rasterizer forward/backward medians (Warp vs gsplat)"),
     },
     "export": {"": ("focusgs_warp.io.cli_export", "convert Gaussians between INRIA PLY and OpenUSD")},
+    "scenes": {
+        "generate": ("focusgs_warp.data.cli_scenes", "write a procedural driving scene (USD)"),
+    },
+    "data": {
+        "build": ("focusgs_warp.data.cli_data", "render the synthetic benchmark from USD scenes"),
+    },
 }
 
 

@@ -1,0 +1,21 @@
+"""``focusgs scenes generate --seed S --out scenes/NAME.usda``: write one procedural driving scene."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seed", type=int, required=True, help="scene seed (int >= 0); same seed -> same file")
+    parser.add_argument("--out", required=True, help="output stage (.usda, .usdc or .usd)")
+
+
+def main(args: argparse.Namespace) -> int:
+    import os
+
+    from focusgs_warp.data.scene_gen import generate_scene, read_ego_path
+
+    path = generate_scene(args.seed, args.out)
+    ego = read_ego_path(path)
+    print(f"wrote {path} ({os.path.getsize(path) / 1024:.0f} KiB, ego path {ego.length:.0f} m)")
+    return 0
