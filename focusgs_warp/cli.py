@@ -14,6 +14,8 @@ import sys
 COMMANDS: dict[str, dict[str, tuple[str, str]]] = {
     "bench": {
         "raster": ("focusgs_warp.bench.raster", "rasterizer forward/backward medians (Warp vs gsplat)"),
+        "ambiguity": ("focusgs_warp.bench.ambiguity", "ambiguity mask + ray lifting + query sampling medians"),
+        "model": ("focusgs_warp.bench.model", "latency and memory of each comparison row, batch 1"),
     },
     "export": {"": ("focusgs_warp.io.cli_export", "convert Gaussians between INRIA PLY and OpenUSD")},
     "scenes": {

@@ -1,0 +1,144 @@
+"""lift_*: masked pixels -> world ray segments [p0, p1], and length-weighted query sampling on them (paper
+"3D Uncertainty Subspace Lifting" and "Uncertainty-Aware Query Sampling").
+
+Pure Warp; the torch boundary is ``focusgs_warp.ops.lifting`` / ``focusgs_warp.ops.sampling``. Nothing here is
+differentiated (index compaction, binary search), so the module is compiled without adjoints.
+
+Compaction is count + exclusive scan + scatter: :func:`lift_flag` marks lifted pixels, ``wp.utils.array_scan``
+turns the flags into output slots, :func:`lift_segments` writes each lifted pixel to its slot. Slots follow
+the row-major order of (view, row, column), so the output order is deterministic on every device.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def lift_flag(
+    depth: wp.array3d[wp.float32],
+    mask: wp.array3d[wp.bool],
+    near_min: float,
+    # outputs
+    flags: wp.array[wp.int32],
+):
+    """flags[(v * H + y) * W + x] = 1 where the pixel is masked and its depth exceeds near_min."""
+    v, y, x = wp.tid()
+    h = depth.shape[1]
+    w = depth.shape[2]
+    lifted = int(0)
+    if mask[v, y, x] and depth[v, y, x] > near_min:
+        lifted = 1
+    flags[(v * h + y) * w + x] = lifted
+
+
+@wp.kernel
+def lift_segments(
+    depth: wp.array3d[wp.float32],
+    flags: wp.array[wp.int32],
+    slots: wp.array[wp.int32],
+    k_inv: wp.array[wp.mat33],
+    c2w_rot: wp.array[wp.mat33],
+    c2w_trans: wp.array[wp.vec3],
+    kappa_rel: float,
+    kappa_abs: float,
+    near_min: float,
+    # outputs
+    p0: wp.array[wp.vec3],
+    p1: wp.array[wp.vec3],
+    origins: wp.array[wp.vec3],
+    dirs: wp.array[wp.vec3],
+    seg_depth: wp.array[wp.float32],
+    t_near: wp.array[wp.float32],
+    t_far: wp.array[wp.float32],
+    view_index: wp.array[wp.int32],
+    pixel_index: wp.array[wp.int32],
+):
+    """Segment of each flagged pixel: r = R_c2w K^-1 [x+0.5, y+0.5, 1], o = t_c2w, depths d -/+ Delta."""
+    v, y, x = wp.tid()
+    h = depth.shape[1]
+    w = depth.shape[2]
+    flat = (v * h + y) * w + x
+    if flags[flat] == 0:
+        return
+    s = slots[flat]
+    d = depth[v, y, x]
+    delta = kappa_rel * d + kappa_abs
+    near = wp.max(d - delta, near_min)
+    far = d + delta
+    r = c2w_rot[v] * (k_inv[v] * wp.vec3(float(x) + 0.5, float(y) + 0.5, 1.0))
+    o = c2w_trans[v]
+    p0[s] = o + near * r
+    p1[s] = o + far * r
+    origins[s] = o
+    dirs[s] = r
+    seg_depth[s] = d
+    t_near[s] = near
+    t_far[s] = far
+    view_index[s] = v
+    pixel_index[s] = y * w + x
+
+
+@wp.func
+def lift_search(cdf: wp.array[wp.float64], value: wp.float64) -> int:
+    """Smallest i with cdf[i] > value (cdf non-decreasing); the last index if none is."""
+    lo = int(0)
+    hi = cdf.shape[0] - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if cdf[mid] > value:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@wp.kernel
+def lift_sample(
+    cdf: wp.array[wp.float64],
+    p0: wp.array[wp.vec3],
+    p1: wp.array[wp.vec3],
+    u_segment: wp.array[wp.float64],
+    u_position: wp.array[wp.float64],
+    # outputs
+    positions: wp.array[wp.vec3],
+    segment_index: wp.array[wp.int32],
+    t: wp.array[wp.float32],
+):
+    """Query q: segment = first i with cdf[i] > u_segment[q] * total, position p0 + t (p1 - p0), t = u_position."""
+    q = wp.tid()
+    total = cdf[cdf.shape[0] - 1]
+    i = lift_search(cdf, u_segment[q] * total)
+    tq = wp.float32(u_position[q])
+    a = p0[i]
+    positions[q] = a + tq * (p1[i] - a)
+    segment_index[q] = i
+    t[q] = tq
+
+
+def lift_flag_launch(depth: wp.array, mask: wp.array, near_min: float, flags: wp.array) -> None:
+    """Launch :func:`lift_flag` over ``depth``'s [V, H, W] grid."""
+    wp.launch(lift_flag, dim=depth.shape, inputs=[depth, mask, float(near_min)], outputs=[flags],
+              device=depth.device)
+
+
+def lift_scan(flags: wp.array, slots: wp.array) -> None:
+    """Exclusive prefix sum of the int32 ``flags`` into ``slots`` (the output slot of each lifted pixel)."""
+    wp.utils.array_scan(flags, slots, inclusive=False)
+
+
+def lift_segments_launch(depth, flags, slots, k_inv, c2w_rot, c2w_trans, kappa_rel, kappa_abs, near_min,
+                         outputs) -> None:
+    """Launch :func:`lift_segments`; ``outputs`` lists its nine output arrays in kernel order."""
+    wp.launch(lift_segments, dim=depth.shape,
+              inputs=[depth, flags, slots, k_inv, c2w_rot, c2w_trans, float(kappa_rel), float(kappa_abs),
+                      float(near_min)],
+              outputs=list(outputs), device=depth.device)
+
+
+def lift_sample_launch(cdf, p0, p1, u_segment, u_position, positions, segment_index, t) -> None:
+    """Launch :func:`lift_sample` with one thread per query."""
+    wp.launch(lift_sample, dim=u_segment.shape[0], inputs=[cdf, p0, p1, u_segment, u_position],
+              outputs=[positions, segment_index, t], device=cdf.device)

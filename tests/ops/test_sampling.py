@@ -1,0 +1,131 @@
+"""sample_queries: exact count, points on segments, length-weighted choice, seeds, fallback, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from focusgs_warp.ops.lifting import RaySegments, lift_segments
+from focusgs_warp.ops.sampling import draw_uniforms, sample_queries
+from focusgs_warp.reference.ambiguity import sample_queries_reference
+
+# Upper 0.1 % points of the chi-square distribution (scipy.stats.chi2.ppf(0.999, df)).
+CHI2_999 = {4: 18.467, 9: 27.877}
+
+
+def make_segments(p0, p1, device) -> RaySegments:
+    """RaySegments from explicit endpoints (origins at p0, unit camera-z fields filled consistently)."""
+    p0 = torch.as_tensor(p0, dtype=torch.float32, device=device)
+    p1 = torch.as_tensor(p1, dtype=torch.float32, device=device)
+    s = p0.shape[0]
+    zeros = torch.zeros(s, device=device)
+    idx = torch.arange(s, device=device)
+    return RaySegments(p0=p0, p1=p1, origins=p0, dirs=p1 - p0, depth=zeros + 0.5, t_near=zeros, t_far=zeros + 1,
+                       view_index=idx * 0, pixel_index=idx, image_size=(1, s))
+
+
+def lifted(device, *, empty=False):
+    """Segments of a small random scene (or an empty mask)."""
+    g = torch.Generator().manual_seed(2)
+    depth = torch.rand(2, 6, 8, generator=g) * 20 + 1
+    mask = torch.zeros(2, 6, 8, dtype=torch.bool) if empty else torch.rand(2, 6, 8, generator=g) < 0.5
+    Ks = torch.tensor([[10.0, 0, 4], [0, 10, 3], [0, 0, 1]]).repeat(2, 1, 1)
+    viewmats = torch.eye(4).repeat(2, 1, 1)
+    viewmats[1, :3, 3] = torch.tensor([1.0, -2.0, 0.5])
+    return lift_segments(depth.to(device), mask.to(device), Ks.to(device), viewmats.to(device)), (depth, Ks, viewmats)
+
+
+def test_exact_count_and_points_on_segments(device):
+    """Exactly N_q points, each at p0 + t (p1 - p0) of its segment with t in [0, 1]."""
+    seg, _ = lifted(device)
+    out = sample_queries(seg, 5000, generator=torch.Generator().manual_seed(0))
+    assert out.positions.shape == (5000, 3) and out.segment_index.shape == (5000,) and not out.used_fallback
+    assert out.positions.device == seg.p0.device and out.segment_index.dtype == torch.int64
+    i, t = out.segment_index, out.t.double()[:, None]
+    assert bool((i >= 0).all()) and bool((i < seg.count).all()) and bool(((t >= 0) & (t <= 1)).all())
+    expect = seg.p0.double()[i] + t * (seg.p1.double()[i] - seg.p0.double()[i])
+    torch.testing.assert_close(out.positions.double(), expect, rtol=1e-5, atol=1e-4)
+    assert torch.equal(out.view_index, seg.view_index[i])
+
+
+def test_matches_reference_with_same_uniforms(device):
+    """With the same uniforms the Warp binary search equals torch.searchsorted on the float64 CDF."""
+    seg, _ = lifted(device)
+    out = sample_queries(seg, 3000, generator=torch.Generator().manual_seed(4))
+    u_seg, u_pos = draw_uniforms(3000, torch.Generator().manual_seed(4))
+    positions, idx = sample_queries_reference(seg.p0.cpu(), seg.p1.cpu(), u_seg, u_pos)
+    assert torch.equal(out.segment_index.cpu(), idx)
+    torch.testing.assert_close(out.positions.cpu().double(), positions, rtol=1e-5, atol=1e-4)
+
+
+def test_choice_frequencies_follow_length(device):
+    """Segment counts pass a chi-square test against length weights, and t is uniform (fixed seed)."""
+    lengths = np.array([1.0, 2.0, 3.0, 4.0, 10.0])
+    p0 = np.zeros((5, 3))
+    p1 = np.stack([lengths * 0.6, np.zeros(5), lengths * 0.8], 1)  # world length = lengths
+    seg = make_segments(p0, p1, device)
+    n = 40000
+    out = sample_queries(seg, n, generator=torch.Generator().manual_seed(123))
+    counts = np.bincount(out.segment_index.cpu().numpy(), minlength=5)
+    expected = n * lengths / lengths.sum()
+    assert ((counts - expected) ** 2 / expected).sum() < CHI2_999[4]
+    t_counts = np.histogram(out.t.cpu().numpy(), bins=10, range=(0.0, 1.0))[0]
+    assert ((t_counts - n / 10) ** 2 / (n / 10)).sum() < CHI2_999[9]
+    # a grossly wrong weighting (uniform over segments) must fail the same test
+    uniform = np.full(5, n / 5)
+    assert ((counts - uniform) ** 2 / uniform).sum() > CHI2_999[4]
+
+
+def test_reproducible_from_seed(device):
+    """One seed gives identical queries, another seed different ones, and the CPU computation from that seed."""
+    seg, _ = lifted(device)
+    a = sample_queries(seg, 2000, generator=torch.Generator().manual_seed(9))
+    b = sample_queries(seg, 2000, generator=torch.Generator().manual_seed(9))
+    c = sample_queries(seg, 2000, generator=torch.Generator().manual_seed(10))
+    assert torch.equal(a.positions, b.positions) and torch.equal(a.segment_index, b.segment_index)
+    assert not torch.equal(a.segment_index, c.segment_index)
+    # the draws come from the CPU generator whatever the device: equal to a CPU computation with that seed
+    u_seg, u_pos = draw_uniforms(2000, torch.Generator().manual_seed(9))
+    positions, idx = sample_queries_reference(seg.p0.cpu(), seg.p1.cpu(), u_seg, u_pos)
+    assert torch.equal(a.segment_index.cpu(), idx)
+    torch.testing.assert_close(a.positions.cpu().double(), positions, rtol=1e-5, atol=1e-4)
+
+
+def test_empty_mask_fallback(device):
+    """An empty mask samples the fallback (evaluated lazily), reported in used_fallback."""
+    empty, (depth, Ks, viewmats) = lifted(device, empty=True)
+    assert empty.count == 0
+    calls = []
+
+    def fallback():
+        calls.append(1)
+        ones = torch.ones(depth.shape, dtype=torch.bool, device=device)
+        return lift_segments(depth.to(device), ones, Ks.to(device), viewmats.to(device))
+
+    out = sample_queries(empty, 100, generator=torch.Generator().manual_seed(0), fallback=fallback)
+    assert out.used_fallback and calls == [1] and out.positions.shape == (100, 3)
+    assert out.segments.count == depth.numel()
+    full, _ = lifted(device)
+    not_used = sample_queries(full, 10, fallback=fallback)
+    assert not not_used.used_fallback and calls == [1]
+    with pytest.raises(ValueError, match="fallback"):
+        sample_queries(empty, 10)
+    with pytest.raises(ValueError, match="fallback"):
+        sample_queries(empty, 10, fallback=empty)
+
+
+def test_bad_input(device):
+    """Bad counts, generators and segment types raise naming the argument."""
+    seg, _ = lifted(device)
+    with pytest.raises(ValueError, match="n_queries"):
+        sample_queries(seg, 0)
+    with pytest.raises(TypeError, match="n_queries"):
+        sample_queries(seg, 10.0)
+    with pytest.raises(TypeError, match="generator"):
+        sample_queries(seg, 10, generator=3)
+    with pytest.raises(TypeError, match="segments"):
+        sample_queries(seg.p0, 10)
+    if torch.cuda.is_available():
+        with pytest.raises(ValueError, match="generator"):
+            sample_queries(seg, 10, generator=torch.Generator(device="cuda"))
