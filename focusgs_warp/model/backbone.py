@@ -1,0 +1,244 @@
+"""Image backbone: torchvision ResNet + FPN -> multi-scale feature maps, stride 4 first.
+
+Omni-Scene (reference/protocols_and_baselines.md 1.1) uses a ResNet-50 initialised from DINO, frozen
+BatchNorm, and an FPN to 128 channels with 4 levels (strides 4/8/16/32); only the stride-4 level feeds the
+pixel branch. Weights are never downloaded: torchvision models are built with ``weights=None`` and an
+optional local checkpoint is loaded with :func:`load_resnet_weights` (DINO / mmdet / torchvision layouts).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn as nn
+import torchvision
+from torchvision.ops import FeaturePyramidNetwork, FrozenBatchNorm2d
+
+from focusgs_warp.checks import check_tensor
+
+RESNETS = {
+    "resnet18": (torchvision.models.resnet18, (64, 128, 256, 512)),
+    "resnet34": (torchvision.models.resnet34, (64, 128, 256, 512)),
+    "resnet50": (torchvision.models.resnet50, (256, 512, 1024, 2048)),
+    "resnet101": (torchvision.models.resnet101, (256, 512, 1024, 2048)),
+}
+"""Supported trunks: name -> (torchvision constructor, channels of layer1..layer4)."""
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+# Wrappers that training frameworks put around a ResNet's keys (DDP "module.", DINO "backbone.",
+# mmdet "backbone.", torchvision detection "body.", encoders "encoder.", Lightning "model.").
+_PREFIXES = ("module.", "backbone.", "encoder.", "body.", "model.")
+# Keys under which checkpoints nest the state dict, tried in this order (DINO's full checkpoints keep
+# "teacher" and "student"; the teacher is the one DINO evaluates).
+_CONTAINERS = ("state_dict", "model", "teacher", "student", "module")
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """Configuration of :class:`Backbone` (validated on construction)."""
+
+    name: str = "resnet50"
+    """Trunk: one of "resnet18", "resnet34", "resnet50", "resnet101" (torchvision definitions)."""
+    fpn_channels: int = 128
+    """Channels of every FPN output level (Omni-Scene: 128)."""
+    weights_path: str | None = None
+    """Local ResNet checkpoint (e.g. DINO ResNet-50) loaded at construction; None trains from scratch."""
+    frozen_bn: bool = True
+    """Use FrozenBatchNorm2d (fixed statistics and affine, like mmdet ``requires_grad=False, norm_eval``).
+    Meant for pretrained weights: from scratch, frozen default BN is the identity, so the light preset
+    uses trainable BatchNorm instead."""
+    strict_weights: bool = True
+    """Raise when the checkpoint lacks any trunk weight; False loads what matches and warns."""
+    normalize_input: bool = True
+    """Apply ImageNet mean/std normalisation inside ``forward`` (inputs are RGB in [0, 1])."""
+
+    def __post_init__(self) -> None:
+        if self.name not in RESNETS:
+            raise ValueError(f"name: expected one of {sorted(RESNETS)}, got {self.name!r}")
+        if isinstance(self.fpn_channels, bool) or not isinstance(self.fpn_channels, int) or self.fpn_channels < 1:
+            raise ValueError(f"fpn_channels: expected a positive int, got {self.fpn_channels!r}")
+        if self.weights_path is not None and not isinstance(self.weights_path, (str, os.PathLike)):
+            raise TypeError(f"weights_path: expected a path string or None, got {type(self.weights_path).__name__}")
+        for name in ("frozen_bn", "strict_weights", "normalize_input"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
+
+    @staticmethod
+    def paper(weights_path: str | None = None) -> "BackboneConfig":
+        """ResNet-50 + FPN-128, frozen BN (Omni-Scene / FocusGS setting)."""
+        return BackboneConfig(name="resnet50", fpn_channels=128, weights_path=weights_path, frozen_bn=True)
+
+    @staticmethod
+    def light() -> "BackboneConfig":
+        """ResNet-18 + FPN-64 with trainable BN, for CPU training from scratch."""
+        return BackboneConfig(name="resnet18", fpn_channels=64, frozen_bn=False)
+
+
+@dataclass
+class WeightsReport:
+    """What :func:`load_resnet_weights` did.
+
+    Attributes:
+        loaded: trunk keys taken from the checkpoint.
+        missing: trunk keys the checkpoint lacks (left at their initial values).
+        unexpected: checkpoint keys (after prefix stripping) that are not trunk keys (e.g. ``fc.*``,
+            DINO projection heads); ignored.
+    """
+
+    loaded: list[str] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
+    unexpected: list[str] = field(default_factory=list)
+
+
+def extract_state_dict(checkpoint: Mapping) -> dict[str, torch.Tensor]:
+    """The flat tensor dict of a checkpoint: unwraps nested containers and strips wrapper prefixes.
+
+    Accepts a plain state dict, ``{"state_dict": ...}``, ``{"model": ...}``, DINO's
+    ``{"teacher": ..., "student": ...}``, and keys prefixed by ``module.``, ``backbone.``, ``encoder.``,
+    ``body.`` or ``model.`` (in any nesting, e.g. ``module.backbone.conv1.weight``).
+    """
+    if not isinstance(checkpoint, Mapping):
+        raise TypeError(f"checkpoint: expected a mapping, got {type(checkpoint).__name__}")
+    state = checkpoint
+    while not any(isinstance(v, torch.Tensor) for v in state.values()):
+        inner = next((state[k] for k in _CONTAINERS if isinstance(state.get(k), Mapping)), None)
+        if inner is None:
+            raise ValueError(
+                f"checkpoint: no tensors found; top-level keys {sorted(state)[:10]} hold none of {_CONTAINERS}"
+            )
+        state = inner
+    out: dict[str, torch.Tensor] = {}
+    for key, value in state.items():
+        if not isinstance(value, torch.Tensor):
+            continue
+        stripped = True
+        while stripped:
+            stripped = False
+            for prefix in _PREFIXES:
+                if key.startswith(prefix):
+                    key, stripped = key[len(prefix):], True
+        out[key] = value
+    return out
+
+
+def load_resnet_weights(
+    trunk: nn.Module, path: str | os.PathLike, *, strict: bool = True, allow_pickle: bool = False
+) -> WeightsReport:
+    """Load a local ResNet checkpoint into ``trunk`` (torchvision key names, no ``fc``).
+
+    Args:
+        trunk: a torchvision ResNet (``fc``/``avgpool`` may be removed).
+        path: checkpoint file (``torch.save`` output) in any layout :func:`extract_state_dict` accepts.
+        strict: raise when a trunk weight is missing from the checkpoint.
+        allow_pickle: load with ``weights_only=False`` (only for trusted files holding non-tensor objects,
+            such as DINO's full training checkpoints with an ``args`` namespace).
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: shape mismatches (every mismatching key listed), no matching key at all, or missing
+            keys when ``strict``.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"weights_path: no file at {path!r}")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=not allow_pickle)
+    except Exception as err:  # noqa: BLE001 - re-raised with the file name and the remedy
+        raise ValueError(
+            f"weights_path: could not read {path!r} as a tensor checkpoint ({err}); if the file is trusted "
+            "and holds non-tensor objects, load it with allow_pickle=True"
+        ) from err
+    source = extract_state_dict(checkpoint)
+    target = trunk.state_dict()
+    report = WeightsReport()
+    mismatches, to_load = [], {}
+    for key, value in source.items():
+        if key.endswith("num_batches_tracked"):
+            continue  # a BN step counter, not a weight; FrozenBatchNorm2d has none
+        if key not in target:
+            report.unexpected.append(key)
+        elif tuple(value.shape) != tuple(target[key].shape):
+            mismatches.append(f"{key}: checkpoint {list(value.shape)} vs model {list(target[key].shape)}")
+        else:
+            to_load[key] = value
+    if mismatches:
+        raise ValueError(f"weights_path: {len(mismatches)} shape mismatches in {path!r}: " + "; ".join(mismatches))
+    if not to_load:
+        raise ValueError(f"weights_path: no key of {path!r} matches the ResNet trunk (first keys: {list(source)[:5]})")
+    report.missing = [k for k in target if k not in to_load and not k.endswith("num_batches_tracked")]
+    report.loaded = sorted(to_load)
+    if report.missing and strict:
+        raise ValueError(f"weights_path: {len(report.missing)} trunk weights missing from {path!r}: {report.missing[:8]}")
+    trunk.load_state_dict(to_load, strict=False)
+    if report.missing:
+        warnings.warn(f"weights_path: {len(report.missing)} trunk weights left at init: {report.missing[:8]}")
+    return report
+
+
+def build_resnet_trunk(name: str, *, frozen_bn: bool) -> nn.Module:
+    """A torchvision ResNet without ``avgpool``/``fc``, randomly initialised (never downloads)."""
+    if name not in RESNETS:
+        raise ValueError(f"name: expected one of {sorted(RESNETS)}, got {name!r}")
+    ctor, _ = RESNETS[name]
+    norm = FrozenBatchNorm2d if frozen_bn else nn.BatchNorm2d
+    trunk = ctor(weights=None, norm_layer=norm)
+    del trunk.fc, trunk.avgpool
+    return trunk
+
+
+def load_dino_resnet50(
+    path: str | os.PathLike, *, frozen_bn: bool = True, strict: bool = True, allow_pickle: bool = False
+) -> tuple[nn.Module, WeightsReport]:
+    """A ResNet-50 trunk with DINO (or any ResNet-50) weights from a local file, and the load report."""
+    trunk = build_resnet_trunk("resnet50", frozen_bn=frozen_bn)
+    report = load_resnet_weights(trunk, path, strict=strict, allow_pickle=allow_pickle)
+    return trunk, report
+
+
+class Backbone(nn.Module):
+    """ResNet + FPN: images [V, H, W, 3] in [0, 1] -> FPN levels, stride 4 first.
+
+    ``forward`` returns a list of 4 tensors ``[V, fpn_channels, ceil(H/s), ceil(W/s)]`` for s = 4, 8, 16, 32.
+    """
+
+    def __init__(self, config: BackboneConfig) -> None:
+        super().__init__()
+        if not isinstance(config, BackboneConfig):
+            raise TypeError(f"config: expected a BackboneConfig, got {type(config).__name__}")
+        self.config = config
+        self.trunk = build_resnet_trunk(config.name, frozen_bn=config.frozen_bn)
+        self.weights_report: WeightsReport | None = None
+        if config.weights_path is not None:
+            self.weights_report = load_resnet_weights(self.trunk, config.weights_path, strict=config.strict_weights)
+        self.fpn = FeaturePyramidNetwork(list(RESNETS[config.name][1]), config.fpn_channels)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def out_channels(self) -> int:
+        return self.config.fpn_channels
+
+    @property
+    def strides(self) -> tuple[int, ...]:
+        return (4, 8, 16, 32)
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """Args: images [V, H, W, 3] RGB in [0, 1] (channel-last, like ``Views.images``)."""
+        check_tensor("images", images, ("V", "H", "W", 3), dtype=(torch.float32, torch.float16, torch.bfloat16))
+        x = images.permute(0, 3, 1, 2)
+        if self.config.normalize_input:
+            x = (x - self.mean.to(x.dtype)) / self.std.to(x.dtype)
+        t = self.trunk
+        x = t.maxpool(t.relu(t.bn1(t.conv1(x))))
+        c2 = t.layer1(x)
+        c3 = t.layer2(c2)
+        c4 = t.layer3(c3)
+        c5 = t.layer4(c4)
+        levels = self.fpn({"c2": c2, "c3": c3, "c4": c4, "c5": c5})
+        return list(levels.values())

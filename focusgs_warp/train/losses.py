@@ -1,0 +1,200 @@
+"""Training objective of FocusGS (paper "Training Objectives").
+
+    L      = L1_full + lambda_lpips * LPIPS_full + lambda_comp * L_comp
+    L_comp = L1_comp + lambda_comp_lpips * LPIPS_comp + lambda_comp_depth * Depth_comp
+
+The full terms compare renders of G_final = G_base U G_comp with the target images. The comp terms use
+images and depths rendered from G_comp alone and the 2D ambiguity mask O_d (pixels with mask 1 only):
+
+- ``comp_l1``: mean |rgb - target| over masked pixels and the 3 channels.
+- ``comp_lpips``: with ``masked_lpips="masked_image"`` (default, as Omni-Scene's masked volume LPIPS)
+  LPIPS(rgb * m, target * m), i.e. both images zeroed outside the mask, averaged over views; with
+  ``"spatial"`` the per-pixel LPIPS map averaged over the masked pixels. The first keeps the unmasked
+  background of a G_comp-only render (mostly empty) out of the comparison entirely; the second also
+  sees the context around the mask through VGG's receptive field.
+- ``comp_depth``: mean |depth - target_depth| [m] over masked pixels, optionally weighted (e.g. by the
+  pseudo-depth confidence, as Omni-Scene's depth loss). Pass the rasterizer's accumulated depth
+  (docs/conventions.md), so a pixel is penalised both for a wrong depth and for too little coverage.
+
+An empty mask gives 0 for every masked term (a defined value, not an error: a sample may have no
+ambiguity). When LPIPS is unavailable (lpips package or local VGG weights missing) the LPIPS terms are
+left out of the dictionary after one warning, unless ``lpips_required`` makes that an error.
+Weights: lambda_lpips = lambda_comp_lpips = 0.05 and lambda_comp_depth = 0.01 follow Omni-Scene's fused /
+volume-branch weights (protocol 1.5); lambda_comp = 1.0 (the paper gives no value).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+
+from focusgs_warp.checks import check_tensor
+from focusgs_warp.eval.metrics import LpipsMetric
+
+MASKED_LPIPS_MODES = ("masked_image", "spatial")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights and options of :class:`FocusGSLoss` (validated on construction)."""
+
+    lambda_lpips: float = 0.05
+    """lambda_1: weight of LPIPS on the full renders (Omni-Scene: 0.05)."""
+    lambda_comp: float = 1.0
+    """lambda_2: weight of L_comp (paper leaves it open; 1.0)."""
+    lambda_comp_lpips: float = 0.05
+    """lambda_c1: weight of the masked LPIPS inside L_comp (Omni-Scene's volume LPIPS: 0.05)."""
+    lambda_comp_depth: float = 0.01
+    """lambda_c2: weight of the masked depth L1 [per metre] inside L_comp (Omni-Scene: 0.01)."""
+    masked_lpips: str = "masked_image"
+    """How the masked LPIPS is formed: "masked_image" or "spatial" (see the module docstring)."""
+    lpips_required: bool = False
+    """Raise when LPIPS is unavailable instead of dropping its terms with a warning."""
+    vgg_weights: str | None = None
+    """Local VGG16 weights for LPIPS (else $FOCUSGS_VGG16_WEIGHTS or the torch hub cache)."""
+
+    def __post_init__(self) -> None:
+        for name in ("lambda_lpips", "lambda_comp", "lambda_comp_lpips", "lambda_comp_depth"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < float("inf"):
+                raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+        if self.masked_lpips not in MASKED_LPIPS_MODES:
+            raise ValueError(f"masked_lpips: expected one of {MASKED_LPIPS_MODES}, got {self.masked_lpips!r}")
+        if not isinstance(self.lpips_required, bool):
+            raise TypeError(f"lpips_required: expected a bool, got {type(self.lpips_required).__name__}")
+        if self.vgg_weights is not None and not isinstance(self.vgg_weights, (str, os.PathLike)):
+            raise TypeError(f"vgg_weights: expected a path string or None, got {type(self.vgg_weights).__name__}")
+
+    @property
+    def uses_lpips(self) -> bool:
+        """Whether any LPIPS term has a non-zero weight."""
+        return self.lambda_lpips > 0 or (self.lambda_comp > 0 and self.lambda_comp_lpips > 0)
+
+
+def l1_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean absolute error over all elements of images [V, H, W, 3]."""
+    check_tensor("pred", pred, ("V", "H", "W", 3))
+    check_tensor("target", target, tuple(pred.shape))
+    return (pred - target).abs().mean()
+
+
+def _mask_weights(mask: torch.Tensor, shape, dtype) -> torch.Tensor:
+    check_tensor("mask", mask, tuple(shape))
+    # The paper uses "only pixels with mask values equal to 1": bool masks as they are, others == 1.
+    return (mask if mask.dtype == torch.bool else mask == 1).to(dtype)
+
+
+def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean |pred - target| over pixels with mask 1 and all channels; images [V, H, W, 3], mask [V, H, W]."""
+    check_tensor("pred", pred, ("V", "H", "W", 3))
+    check_tensor("target", target, tuple(pred.shape))
+    m = _mask_weights(mask, pred.shape[:3], pred.dtype)
+    return ((pred - target).abs() * m[..., None]).sum() / (3 * m.sum()).clamp_min(1)
+
+
+def masked_depth_l1(
+    depth: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *, weights: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Mean (weighted) |depth - target| [m] over pixels with mask 1; all inputs [V, H, W].
+
+    With ``weights`` (e.g. confidence in [0, 1]) the sum of weighted errors is divided by the number of
+    masked pixels, so low confidence lowers the term rather than renormalising it.
+    """
+    check_tensor("depth", depth, ("V", "H", "W"))
+    check_tensor("target_depth", target, tuple(depth.shape))
+    m = _mask_weights(mask, depth.shape, depth.dtype)
+    err = (depth - target).abs()
+    if weights is not None:
+        check_tensor("depth_weights", weights, tuple(depth.shape))
+        err = err * weights
+    return (err * m).sum() / m.sum().clamp_min(1)
+
+
+def masked_lpips(
+    lpips: LpipsMetric, pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *, mode: str = "masked_image"
+) -> torch.Tensor:
+    """Masked LPIPS of images [V, H, W, 3] with mask [V, H, W] (``mode`` as in the module docstring)."""
+    m = _mask_weights(mask, pred.shape[:3], pred.dtype)
+    if mode == "masked_image":
+        return lpips(pred * m[..., None], target * m[..., None]).mean()
+    if mode == "spatial":
+        return (lpips(pred, target, spatial=True) * m).sum() / m.sum().clamp_min(1)
+    raise ValueError(f"mode: expected one of {MASKED_LPIPS_MODES}, got {mode!r}")
+
+
+class FocusGSLoss(nn.Module):
+    """The FocusGS objective; holds the (frozen) LPIPS network so ``.to(device)`` moves it."""
+
+    def __init__(self, config: LossConfig = LossConfig()) -> None:
+        super().__init__()
+        if not isinstance(config, LossConfig):
+            raise TypeError(f"config: expected a LossConfig, got {type(config).__name__}")
+        self.config = config
+        self.lpips = None
+        if config.uses_lpips:
+            metric = LpipsMetric(vgg_weights=config.vgg_weights, required=config.lpips_required)
+            self.lpips = metric if metric.available else None
+
+    @property
+    def lpips_available(self) -> bool:
+        return self.lpips is not None
+
+    def forward(
+        self,
+        rgb: torch.Tensor,
+        target_rgb: torch.Tensor,
+        *,
+        comp_rgb: torch.Tensor | None = None,
+        comp_target_rgb: torch.Tensor | None = None,
+        comp_depth: torch.Tensor | None = None,
+        comp_target_depth: torch.Tensor | None = None,
+        ambiguity_mask: torch.Tensor | None = None,
+        depth_weights: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Named loss terms (unweighted) and ``"total"`` (weighted sum).
+
+        Args:
+            rgb, target_rgb: renders of G_final and targets, [V, H, W, 3] in [0, 1].
+            comp_rgb, comp_depth: RGB [V', H, W, 3] and accumulated depth [V', H, W] rendered from G_comp
+                alone at the views where ``ambiguity_mask`` [V', H, W] is defined; omit all comp inputs
+                for rows without completion (a), (b).
+            comp_target_rgb, comp_target_depth: their targets (same shapes); depth in metres.
+            depth_weights: optional per-pixel weights of the depth term [V', H, W].
+
+        Keys: ``full_l1``, ``full_lpips``, and with completion ``comp_l1``, ``comp_lpips``, ``comp_depth``,
+        ``comp`` (= L_comp), then ``total``. LPIPS keys are absent when LPIPS is off or unavailable.
+        """
+        cfg = self.config
+        terms = {"full_l1": l1_loss(rgb, target_rgb)}
+        total = terms["full_l1"]
+        if self.lpips is not None and cfg.lambda_lpips > 0:
+            terms["full_lpips"] = self.lpips(rgb, target_rgb).mean()
+            total = total + cfg.lambda_lpips * terms["full_lpips"]
+        comp_inputs = (comp_rgb, comp_target_rgb, comp_depth, comp_target_depth, ambiguity_mask)
+        if any(t is not None for t in comp_inputs):
+            names = ("comp_rgb", "comp_target_rgb", "comp_depth", "comp_target_depth", "ambiguity_mask")
+            missing = [n for n, t in zip(names, comp_inputs) if t is None]
+            if missing:
+                raise ValueError(f"{missing[0]}: required with the other completion inputs, got None")
+            comp = self._comp_terms(terms, comp_rgb, comp_target_rgb, comp_depth, comp_target_depth,
+                                    ambiguity_mask, depth_weights)
+            total = total + cfg.lambda_comp * comp
+        terms["total"] = total
+        return terms
+
+    def _comp_terms(self, terms, rgb, target_rgb, depth, target_depth, mask, depth_weights) -> torch.Tensor:
+        cfg = self.config
+        check_tensor("ambiguity_mask", mask, (rgb.shape[0], rgb.shape[1], rgb.shape[2]))
+        terms["comp_l1"] = masked_l1(rgb, target_rgb, mask)
+        comp = terms["comp_l1"]
+        if self.lpips is not None and cfg.lambda_comp_lpips > 0:
+            terms["comp_lpips"] = masked_lpips(self.lpips, rgb, target_rgb, mask, mode=cfg.masked_lpips)
+            comp = comp + cfg.lambda_comp_lpips * terms["comp_lpips"]
+        check_tensor("comp_depth", depth, tuple(mask.shape))
+        terms["comp_depth"] = masked_depth_l1(depth, target_depth, mask, weights=depth_weights)
+        comp = comp + cfg.lambda_comp_depth * terms["comp_depth"]
+        terms["comp"] = comp
+        return comp
