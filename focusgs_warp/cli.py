@@ -15,6 +15,7 @@ COMMANDS: dict[str, dict[str, tuple[str, str]]] = {
     "bench": {
         "raster": ("focusgs_warp.bench.raster", "rasterizer forward/backward medians (Warp vs gsplat)"),
         "ambiguity": ("focusgs_warp.bench.ambiguity", "ambiguity mask + ray lifting + query sampling medians"),
+        "sparse-conv": ("focusgs_warp.bench.sparse_conv", "sparse conv map build/forward/backward medians (Warp vs dense conv3d)"),
         "model": ("focusgs_warp.bench.model", "latency and memory of each comparison row, batch 1"),
     },
     "export": {"": ("focusgs_warp.io.cli_export", "convert Gaussians between INRIA PLY and OpenUSD")},

@@ -16,6 +16,8 @@ Weight layout: ``weight [K^3, C_in, C_out]`` with offset index ``k = (dx + r) K^
 ``conv3d_weight [C_out, C_in, kx, ky, kz]`` via ``weight = conv3d_weight.permute(2, 3, 4, 1, 0).reshape(K^3,
 C_in, C_out)`` (:func:`conv3d_weight_to_sparse`). Voxel coordinates per axis must lie in ``[-2^20, 2^20 - 1]``.
 All kernels are deterministic (no float atomics): results are identical run to run on CPU and CUDA.
+``algo="auto"`` uses the tiled implicit GEMM (``wp.tile_matmul``) when both channel counts are multiples of 8
+and >= 16, else the portable SIMT kernels; both are exact fp32/fp64 (no TF32).
 """
 
 from __future__ import annotations
@@ -136,6 +138,8 @@ def build_voxel_geometry(
     check_tensor("positions", positions, ("Q", 3), dtype=_FLOATS, finite=True)
     voxel_size = check_finite_float("voxel_size", voxel_size, minimum=0.0, strict=True)
     origin = _check_origin(origin)
+    if not isinstance(kernel_sizes, Sequence):
+        raise TypeError(f"kernel_sizes: expected a sequence of odd ints, got {type(kernel_sizes).__name__}")
     sizes = [_check_kernel_size(k) for k in kernel_sizes]
     init()
     with stream_scope(positions.device):

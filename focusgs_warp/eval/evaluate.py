@@ -1,0 +1,126 @@
+"""Evaluation: image and depth metrics on all target views and on the novel views alone, Gaussian
+counts and latency, written as JSON and a markdown table.
+
+Protocol (Omni-Scene's, ``shared/reference/protocols_and_baselines.md`` 1.8-1.9):
+- PSNR / SSIM / LPIPS per target image, averaged over the views of a sample, then over samples.
+  ``all`` = every target (18 for driving samples, including the 6 re-rendered inputs), ``novel`` = the
+  targets flagged novel (12).
+- PCC between the rendered accumulated depth and the relative-depth reference, over all pixels of the
+  sample's views (one value per sample), averaged over samples.
+- LPIPS is reported as null with the reason when its VGG weights are not available locally.
+- Latency: CUDA-synchronised wall clock after ``warmup`` samples, batch 1: reconstruction (backbone ->
+  all Gaussians), render per view, and total for all target views.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+
+import torch
+
+from focusgs_warp.eval import metrics
+from focusgs_warp.train.objective import render
+
+
+@dataclass
+class EvalResult:
+    """Averages over the evaluated samples (None where a metric is unavailable)."""
+
+    samples: int
+    all: dict[str, float | None]
+    novel: dict[str, float | None]
+    counts: dict[str, float]
+    latency_ms: dict[str, float]
+    device: str
+    lpips_note: str = ""
+    per_sample: list[dict] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def markdown(self, title: str = "") -> str:
+        def f(v, nd=3):
+            return "n/a" if v is None else f"{v:.{nd}f}"
+
+        lines = [f"### {title}" if title else "", f"{self.samples} samples on {self.device}", "",
+                 "| views | PSNR | SSIM | LPIPS | PCC |", "|---|---|---|---|---|"]
+        for name in ("all", "novel"):
+            m = getattr(self, name)
+            lines.append(f"| {name} | {f(m['psnr'], 2)} | {f(m['ssim'])} | {f(m['lpips'])} | {f(m['pcc'])} |")
+        c, t = self.counts, self.latency_ms
+        lines += ["", f"Gaussians: base {c['base']:.0f}, completion {c['completion']:.0f}, volume {c['volume']:.0f}, "
+                  f"total {c['total']:.0f}",
+                  f"Latency (median ms): reconstruction {t['reconstruction']:.1f}, render/view {t['render_per_view']:.2f}, "
+                  f"total {t['total']:.1f}"]
+        if self.lpips_note:
+            lines.append(f"LPIPS: {self.lpips_note}")
+        return "\n".join(lines)
+
+
+def _sync(device) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _scores(pred, target, lpips_fn) -> dict[str, float | None]:
+    out = {"psnr": float(metrics.psnr(pred, target).mean()), "ssim": float(metrics.ssim(pred, target).mean())}
+    out["lpips"] = float(lpips_fn(pred, target).mean()) if lpips_fn is not None else None
+    return out
+
+
+@torch.no_grad()
+def evaluate_sample(model, sample, *, lpips_fn=None) -> dict:
+    """Metrics, counts and timings of one sample (on the model's device)."""
+    device = sample.inputs.images.device
+    _sync(device)
+    t0 = time.perf_counter()
+    recon = model(sample)
+    _sync(device)
+    t1 = time.perf_counter()
+    out = render(recon.gaussians, sample.targets)
+    _sync(device)
+    t2 = time.perf_counter()
+    pred = out.rgb.clamp(0, 1)
+    gt = sample.targets.images
+    row = {"key": sample.key, "all": _scores(pred, gt, lpips_fn), "counts": recon.counts()}
+    novel = [i for i, n in enumerate(sample.novel) if n] if sample.novel else []
+    row["novel"] = _scores(pred[novel], gt[novel], lpips_fn) if novel else None
+    ref = sample.target_rel_depth
+    row["all"]["pcc"] = None if ref is None else float(metrics.pcc(out.depth, ref))
+    if row["novel"] is not None:
+        row["novel"]["pcc"] = None if ref is None else float(metrics.pcc(out.depth[novel], ref[novel]))
+    views = sample.targets.count
+    row["latency_ms"] = {"reconstruction": (t1 - t0) * 1e3, "render_per_view": (t2 - t1) * 1e3 / views,
+                         "total": (t2 - t0) * 1e3}
+    return row
+
+
+def _mean(rows, key, metric):
+    vals = [r[key][metric] for r in rows if r[key] is not None and r[key].get(metric) is not None]
+    return statistics.fmean(vals) if vals else None
+
+
+def evaluate(model, samples, *, device, warmup: int = 2, lpips_fn=None, lpips_note: str = "") -> EvalResult:
+    """Evaluate ``model`` on an iterable of Samples; the first ``warmup`` are also timed out of the latency."""
+    from focusgs_warp.bench.common import device_name
+
+    model.eval()
+    rows = []
+    for sample in samples:
+        rows.append(evaluate_sample(model, sample.to(device), lpips_fn=lpips_fn))
+    if not rows:
+        raise ValueError("samples: expected at least one sample to evaluate")
+    timed = rows[warmup:] if len(rows) > warmup else rows
+    names = ("psnr", "ssim", "lpips", "pcc")
+    return EvalResult(
+        samples=len(rows),
+        all={m: _mean(rows, "all", m) for m in names},
+        novel={m: _mean(rows, "novel", m) for m in names},
+        counts={k: statistics.fmean(r["counts"][k] for r in rows) for k in rows[0]["counts"]},
+        latency_ms={k: statistics.median(r["latency_ms"][k] for r in timed) for k in timed[0]["latency_ms"]},
+        device=device_name(device),
+        lpips_note=lpips_note,
+        per_sample=rows,
+    )

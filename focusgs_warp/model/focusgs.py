@@ -1,0 +1,207 @@
+"""FocusGS and its comparison rows as one configurable model.
+
+``FocusGS(config)(sample) -> Reconstruction``: backbone -> pixel-aligned base Gaussians (G_base) ->
+[ambiguity localization on the predicted depth -> ray-segment lifting -> N_q queries -> targeted
+structure completion (G_comp)] and/or [an Omni-Scene-like triplane volume branch (G_vol)].
+
+Rows of the paper are config switches, not forks (presets in :mod:`focusgs_warp.model.presets`):
+(a) pixel baseline: ``pixel.use_depth_init=False``, ``completion=None``; (b) + depth init;
+(c) + random structure completion: ``query_source="random_volume"``; (d) FocusGS: ``"manifold"``;
+mask variants ``random_mask`` / ``rgb_edge`` / ``oracle``; w/o self-context / cross-view through
+``completion.use_self_context`` / ``use_cross_view``; Omni-like: ``volume=VolumeBranchConfig()``.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+from enum import Enum
+
+import torch
+from torch import nn
+
+from focusgs_warp.checks import check_finite_float
+from focusgs_warp.data.sample import Sample
+from focusgs_warp.model.backbone import Backbone, BackboneConfig
+from focusgs_warp.model.completion import CompletionConfig, TargetedCompletion
+from focusgs_warp.model.gaussians import Gaussians
+from focusgs_warp.model.pixel_branch import PixelBranch, PixelBranchConfig
+from focusgs_warp.model.volume_branch import VolumeBranch, VolumeBranchConfig
+
+
+class QuerySource(str, Enum):
+    """Where the completion queries come from."""
+
+    MANIFOLD = "manifold"  # ours: the depth-gradient ambiguity manifold, lifted to ray segments
+    RANDOM_VOLUME = "random_volume"  # row (c): uniform in the scene volume
+    RANDOM_MASK = "random_mask"  # a random 2D mask with the manifold's density, lifted
+    RGB_EDGE = "rgb_edge"  # Canny edges of the input images (dilated like the manifold), lifted
+    ORACLE = "oracle"  # top-error pixels of the base render versus the input images, lifted
+
+
+@dataclass(frozen=True)
+class AmbiguityConfig:
+    """Ambiguity localization and query sampling (paper Sec. "Geometric Ambiguity Localization")."""
+
+    tau_g: float = 3.0
+    """Gradient threshold on the central-difference depth gradient [m per pixel step] (paper: 3)."""
+    kernel_size: int = 3
+    """Side of the square dilation window, odd (paper: 3)."""
+    depth_range: tuple[float, float] = (0.0, 100.0)
+    """Depth is clipped to this range before the gradient [m] (paper: [0, 100])."""
+    kappa_rel: float = 0.1
+    """Segment half-length relative to depth: Delta = kappa_rel d + kappa_abs (paper gives none)."""
+    kappa_abs: float = 0.5
+    """Absolute part of the segment half-length [m]."""
+    oracle_top_fraction: float = 0.1
+    """Oracle mask: this fraction of highest-error pixels per view."""
+    volume_range: tuple[float, float, float, float, float, float] = (-50.0, -50.0, -3.0, 50.0, 50.0, 12.0)
+    """Box for ``random_volume`` queries, (x0, y0, z0, x1, y1, z1) [m] (Omni-Scene's pc_range)."""
+
+    def __post_init__(self) -> None:
+        check_finite_float("tau_g", self.tau_g, minimum=0.0)
+        check_finite_float("kappa_rel", self.kappa_rel, minimum=0.0)
+        check_finite_float("kappa_abs", self.kappa_abs, minimum=0.0)
+        check_finite_float("oracle_top_fraction", self.oracle_top_fraction, minimum=0.0, strict=True)
+        if self.oracle_top_fraction > 1:
+            raise ValueError(f"oracle_top_fraction: expected a fraction in (0, 1], got {self.oracle_top_fraction}")
+        lo, hi = self.volume_range[:3], self.volume_range[3:]
+        if not all(a < b for a, b in zip(lo, hi)):
+            raise ValueError(f"volume_range: expected (x0, y0, z0, x1, y1, z1) with x0 < x1 etc., got {self.volume_range}")
+
+
+@dataclass(frozen=True)
+class FocusGSConfig:
+    """The whole model. ``completion=None`` gives the pixel-only rows; ``volume`` adds the Omni-like branch."""
+
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    """ResNet + FPN (stride-4 level feeds the pixel branch)."""
+    pixel: PixelBranchConfig = field(default_factory=PixelBranchConfig)
+    """Pixel-aligned base Gaussians (one per input pixel)."""
+    ambiguity: AmbiguityConfig = field(default_factory=AmbiguityConfig)
+    """Mask, lifting and sampling options."""
+    completion: CompletionConfig | None = field(default_factory=CompletionConfig)
+    """Targeted structure completion; None disables it (rows (a), (b), Omni-like)."""
+    query_source: QuerySource = QuerySource.MANIFOLD
+    """Where completion queries come from (ours, random volume, mask variants)."""
+    volume: VolumeBranchConfig | None = None
+    """Omni-Scene-like dense volume branch; None disables it."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.query_source, QuerySource):
+            object.__setattr__(self, "query_source", QuerySource(self.query_source))
+        if self.pixel.in_channels != self.backbone.fpn_channels:
+            raise ValueError(f"pixel.in_channels: expected backbone.fpn_channels={self.backbone.fpn_channels}, "
+                             f"got {self.pixel.in_channels}")
+        if self.completion is not None and self.completion.attention.embed_dims != self.completion.embed_dims:
+            raise ValueError("completion.attention.embed_dims: expected completion.embed_dims")
+        if self.volume is not None:
+            image_channels = self.volume.value_channels or self.volume.channels
+            if image_channels != self.backbone.fpn_channels:
+                raise ValueError(f"volume.value_channels: the volume branch reads backbone features with "
+                                 f"{self.backbone.fpn_channels} channels, got {image_channels}")
+        if self.volume is not None and self.volume.pixel_feature_channels not in (None, self.pixel.unet_channels[0]):
+            raise ValueError(f"volume.pixel_feature_channels: expected None or pixel.unet_channels[0]="
+                             f"{self.pixel.unet_channels[0]}, got {self.volume.pixel_feature_channels}")
+
+    def gaussian_counts(self, num_views: int, height: int, width: int) -> dict[str, int]:
+        """Gaussians per sample (base, completion, volume, total), computed without building the model."""
+        base = PixelBranch.gaussian_count(num_views, height, width)
+        comp = self.completion.n_queries if self.completion is not None else 0
+        vol = self.volume.num_gaussians if self.volume is not None else 0
+        return {"base": base, "completion": comp, "volume": vol, "total": base + comp + vol}
+
+
+@dataclass
+class Reconstruction:
+    """What :class:`FocusGS` produces for one sample.
+
+    Attributes:
+        base: G_base (pixel-aligned), N = V H W.
+        completion: G_comp (N_q) or None.
+        volume: Omni-like volume Gaussians or None.
+        depth: predicted per-pixel depth of the input views [m], [V, H, W].
+        mask: the 2D mask the queries were lifted from, bool [V, H, W], or None.
+        n_segments: number of lifted segments (0 when the fallback was used or no lifting).
+        used_fallback: True when the mask was empty and queries came from all pixels' segments.
+        anchors: the sampled query anchors [Q, 3] before refinement, or None.
+    """
+
+    base: Gaussians
+    completion: Gaussians | None = None
+    volume: Gaussians | None = None
+    depth: torch.Tensor | None = None
+    mask: torch.Tensor | None = None
+    n_segments: int = 0
+    used_fallback: bool = False
+    anchors: torch.Tensor | None = None
+
+    @property
+    def extra(self) -> Gaussians | None:
+        """The Gaussians added to G_base (completion or volume), rendered alone for the auxiliary losses."""
+        return self.completion if self.completion is not None else self.volume
+
+    @property
+    def gaussians(self) -> Gaussians:
+        """G_final = G_base U extra (base first)."""
+        return self.base if self.extra is None else Gaussians.cat([self.base, self.extra])
+
+    def parts(self) -> dict[str, Gaussians]:
+        """Named parts for export (USD prims): Base, and Completion or Volume when present."""
+        out = {"Base": self.base}
+        if self.completion is not None:
+            out["Completion"] = self.completion
+        if self.volume is not None:
+            out["Volume"] = self.volume
+        return out
+
+    def counts(self) -> dict[str, int]:
+        n = lambda g: 0 if g is None else g.count  # noqa: E731
+        return {"base": self.base.count, "completion": n(self.completion), "volume": n(self.volume),
+                "total": self.base.count + n(self.completion) + n(self.volume)}
+
+
+class FocusGS(nn.Module):
+    """FocusGS and the comparison rows (see the module docstring)."""
+
+    def __init__(self, config: FocusGSConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or FocusGSConfig()
+        self.backbone = Backbone(config.backbone)
+        self.pixel = PixelBranch(config.pixel)
+        self.completion = TargetedCompletion(config.completion) if config.completion is not None else None
+        self.volume = VolumeBranch(config.volume) if config.volume is not None else None
+
+    def forward(self, sample: Sample, *, generator: torch.Generator | None = None) -> Reconstruction:
+        """Reconstruct one sample from its input views.
+
+        ``generator`` (a CPU torch.Generator) makes query sampling reproducible; by default it is
+        seeded from the sample key in eval mode and torch's global RNG is used in training.
+        """
+        views = sample.inputs
+        H, W = views.height, views.width
+        levels = self.backbone(views.images)
+        pix = self.pixel(levels[0], Ks=views.Ks, viewmats=views.viewmats, height=H, width=W,
+                         pseudo_depth=sample.pseudo_depth, pseudo_conf=sample.pseudo_conf)
+        recon = Reconstruction(base=pix.gaussians, depth=pix.depth)
+        if self.completion is not None:
+            if generator is None and not self.training:
+                generator = torch.Generator().manual_seed(zlib.crc32(sample.key.encode()))
+            anchors = self._anchors(recon, sample, generator)
+            n_levels = self.config.completion.attention.num_levels
+            out = self.completion(anchors, levels[:n_levels], views.Ks, views.viewmats, image_size=(H, W))
+            recon.completion = out.gaussians
+            recon.anchors = anchors
+        if self.volume is not None:
+            n_levels = self.config.volume.num_levels
+            fuse = self.config.volume.pixel_feature_channels is not None
+            feats = pix.features.permute(0, 2, 3, 1).reshape(-1, pix.features.shape[1]) if fuse else None
+            vol = self.volume(levels[:n_levels], views.Ks, views.viewmats, image_size=(H, W),
+                              pixel_means=pix.gaussians.means if fuse else None, pixel_features=feats)
+            recon.volume = vol.gaussians
+        return recon
+
+    def _anchors(self, recon: Reconstruction, sample: Sample, generator) -> torch.Tensor:
+        from focusgs_warp.model import queries
+
+        return queries.sample_anchors(self.config, recon, sample, generator)

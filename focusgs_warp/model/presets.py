@@ -1,0 +1,78 @@
+"""Named configs for every row of the paper's tables, at paper scale and at CPU scale.
+
+``preset(row, scale="paper" | "cpu")`` returns a :class:`FocusGSConfig`; ``configs/*.yaml`` mirror these.
+
+Rows: ``pixel_baseline`` (a), ``depth_init`` (b), ``random_completion`` (c), ``focusgs`` (d),
+``mask_random``, ``mask_rgb_edge``, ``mask_oracle``, ``no_self_context``, ``no_cross_view``,
+``omni_like``. The paper setting is 224x400, ResNet-50 + FPN 128, N_q = 60,000, 4 blocks; the CPU
+setting is 112x200 or smaller, ResNet-18 + FPN 64, a light U-Net, 64-channel completion and
+N_q = 60,000 * (112*200)/(224*400) = 15,000 (the same queries per pixel).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from focusgs_warp.model.backbone import BackboneConfig
+from focusgs_warp.model.completion import CompletionConfig
+from focusgs_warp.model.deformable_attention import MultiViewDeformableAttentionConfig
+from focusgs_warp.model.focusgs import AmbiguityConfig, FocusGSConfig, QuerySource
+from focusgs_warp.model.pixel_branch import PixelBranchConfig
+from focusgs_warp.model.volume_branch import VolumeBranchConfig
+
+ROWS = ("pixel_baseline", "depth_init", "random_completion", "focusgs", "mask_random", "mask_rgb_edge",
+        "mask_oracle", "no_self_context", "no_cross_view", "omni_like")
+PAPER_PIXELS = 224 * 400
+
+
+def scaled_queries(n_queries: int, height: int, width: int) -> int:
+    """N_q scaled to a resolution so the queries per input pixel stay those of the paper at 224x400."""
+    return max(1, round(n_queries * height * width / PAPER_PIXELS))
+
+
+def _base(scale: str, n_queries: int | None) -> FocusGSConfig:
+    if scale == "paper":
+        return FocusGSConfig(backbone=BackboneConfig.paper(), pixel=PixelBranchConfig.paper(),
+                             completion=CompletionConfig(n_queries=n_queries or 60_000))
+    if scale == "cpu":
+        c = 64
+        attention = MultiViewDeformableAttentionConfig(embed_dims=c, num_groups=4, num_learnable=2)
+        return FocusGSConfig(
+            backbone=BackboneConfig.light(), pixel=PixelBranchConfig.light(in_channels=c),
+            completion=CompletionConfig(n_queries=n_queries or scaled_queries(60_000, 112, 200), embed_dims=c,
+                                        n_blocks=4, attention=attention, voxel_size=0.5),
+        )
+    raise ValueError(f"scale: expected 'paper' or 'cpu', got {scale!r}")
+
+
+def _volume(scale: str) -> VolumeBranchConfig:
+    if scale == "paper":
+        return VolumeBranchConfig()
+    # CPU: the same 100 x 100 x 15 m range at a quarter of the resolution per axis in x/y
+    return VolumeBranchConfig(grid=(48, 48, 8), channels=64, num_heads=4, ffn_dims=128, pixel_feature_channels=32,
+                              pos_dims=(24, 24, 16))
+
+
+def preset(row: str, *, scale: str = "paper", n_queries: int | None = None, n_blocks: int | None = None) -> FocusGSConfig:
+    """The config of one table row (see the module docstring)."""
+    if row not in ROWS:
+        raise ValueError(f"row: expected one of {', '.join(ROWS)}, got {row!r}")
+    cfg = _base(scale, n_queries)
+    comp = cfg.completion
+    if n_blocks is not None:
+        comp = dataclasses.replace(comp, n_blocks=n_blocks)
+    replace = dataclasses.replace
+    if row == "pixel_baseline":
+        return replace(cfg, pixel=replace(cfg.pixel, use_depth_init=False), completion=None)
+    if row == "depth_init":
+        return replace(cfg, completion=None)
+    if row == "omni_like":
+        return replace(cfg, completion=None, volume=_volume(scale))
+    sources = {"random_completion": QuerySource.RANDOM_VOLUME, "mask_random": QuerySource.RANDOM_MASK,
+               "mask_rgb_edge": QuerySource.RGB_EDGE, "mask_oracle": QuerySource.ORACLE}
+    if row == "no_self_context":
+        comp = replace(comp, use_self_context=False)
+    if row == "no_cross_view":
+        comp = replace(comp, use_cross_view=False)
+    return replace(cfg, completion=comp, query_source=sources.get(row, QuerySource.MANIFOLD),
+                   ambiguity=AmbiguityConfig())

@@ -1,0 +1,228 @@
+"""Tests for focusgs_warp.model.deformable_attention against the slow loop reference."""
+
+import pytest
+import torch
+from torch import nn
+
+from focusgs_warp.geometry import look_at_viewmat
+from focusgs_warp.model.deformable_attention import (
+    MultiViewDeformableAttention,
+    MultiViewDeformableAttentionConfig,
+    masked_joint_softmax,
+    project_to_unit,
+    sample_multiview,
+)
+from focusgs_warp.reference.deformable_attention import deformable_attention_reference
+
+IMAGE = (30, 40)  # H, W pixels
+
+
+def _cameras(dtype, device, V=3):
+    eyes = [(4.0, 0.0, 0.5), (0.0, 4.0, 0.0), (-3.0, -3.0, 1.0)][:V]
+    vm = torch.stack([look_at_viewmat(e, (0.0, 0.0, 0.0), dtype=torch.float64) for e in eyes])
+    Ks = torch.tensor([[30.0, 0, 20.0], [0, 28.0, 15.0], [0, 0, 1]], dtype=torch.float64).repeat(V, 1, 1)
+    return Ks.to(device, dtype), vm.to(device, dtype)
+
+
+def _queries(Q, C, dtype, device, far=0):
+    means = torch.rand(Q, 3, dtype=torch.float64) * 2 - 1
+    if far:
+        means[-far:] = torch.tensor([0.0, 0.0, 60.0], dtype=torch.float64)  # above every frustum
+    scales = torch.rand(Q, 3, dtype=torch.float64) * 0.3 + 0.1
+    scales[0] = 4.0  # a large query whose key points leave some images (partial masking)
+    quats = torch.randn(Q, 4, dtype=torch.float64)
+    feats = torch.randn(Q, C, dtype=torch.float64)
+    return [t.to(device, dtype) for t in (feats, means, scales, quats)]
+
+
+def _module(cfg, dtype, device):
+    m = MultiViewDeformableAttention(cfg).to(device, dtype)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.normal_(0.0, 0.4)
+    return m.eval()
+
+
+def _params(m):
+    """Reference parameter dict (CPU leaf copies) and the (module parameter name, copy) pairs."""
+    named = dict(m.named_parameters())
+    copy = {n: p.detach().cpu().requires_grad_(True) for n, p in named.items()}
+    a = "aggregation."
+    params = {"weights_w": copy[a + "weights_fc.weight"], "weights_b": copy[a + "weights_fc.bias"],
+              "out_w": copy[a + "output_proj.weight"], "out_b": copy[a + "output_proj.bias"], "camera": None}
+    if m.aggregation.camera_encoder is not None:
+        c = a + "camera_encoder."
+        params["camera"] = [(copy[f"{c}{j}.weight"], copy[f"{c}{j}.bias"], copy[f"{c}{j + 2}.weight"],
+                             copy[f"{c}{j + 2}.bias"]) for j in (0, 3)]  # (Linear, LayerNorm) x 2
+    if m.learnable_fc is not None:
+        params["learnable_w"], params["learnable_b"] = copy["learnable_fc.weight"], copy["learnable_fc.bias"]
+    return params, list(copy.items())
+
+
+def _ref_cfg(cfg):
+    return {
+        "fix_scale": cfg.fix_scale, "num_learnable": cfg.num_learnable, "learnable_scale": cfg.learnable_scale,
+        "num_groups": cfg.num_groups, "depth_eps": cfg.depth_eps, "residual": cfg.residual.value,
+        "use_camera_embed": cfg.use_camera_embed,
+    }
+
+
+@pytest.mark.parametrize("residual,camera", [("add", True), ("cat", False)])
+def test_matches_reference_forward_and_backward(device, residual, camera):
+    """Forward and input/parameter gradients equal the loop reference (float64, 2 levels, 1 far query)."""
+    cfg = MultiViewDeformableAttentionConfig(
+        embed_dims=8, num_groups=2, num_levels=2, num_learnable=2, learnable_scale=3.0,
+        use_camera_embed=camera, num_cams=3, residual=residual,
+    )
+    m = _module(cfg, torch.float64, device)
+    Ks, vm = _cameras(torch.float64, device)
+    feats, means, scales, quats = _queries(4, 8, torch.float64, device, far=1)
+    maps = [torch.randn(3, 8, h, w, dtype=torch.float64, device=device) for h, w in ((6, 8), (3, 4))]
+    pos = torch.randn(4, 8, dtype=torch.float64, device=device)
+    inputs = [feats, means, scales, quats, *maps, pos]
+    for t in inputs:
+        t.requires_grad_(True)
+    out = m(feats, means, scales, quats, maps, Ks, vm, image_size=IMAGE, pos_embed=pos)
+    cpu_in = [t.detach().cpu().requires_grad_(True) for t in inputs]
+    params, pairs = _params(m)
+    ref = deformable_attention_reference(
+        *cpu_in[:4], cpu_in[4:6], Ks.cpu(), vm.cpu(), image_size=IMAGE, params=params, cfg=_ref_cfg(cfg),
+        pos_embed=cpu_in[6],
+    )
+    assert out.shape == (4, cfg.out_dims)
+    _, mask = project_to_unit(m.key_points(feats, means, scales, quats), Ks, vm, image_size=IMAGE, eps=1e-5)
+    assert 0 < int(mask[:, 0].sum()) < mask[:, 0].numel() and not mask[:, 3].any()  # partial and all-miss rows
+    torch.testing.assert_close(out.cpu(), ref, atol=1e-10, rtol=1e-9)
+    cot = torch.randn_like(ref)
+    names, copies = zip(*pairs)
+    got = torch.autograd.grad(out, inputs + [dict(m.named_parameters())[n] for n in names], cot.to(device))
+    want = torch.autograd.grad(ref, cpu_in + list(copies), cot)
+    labels = ["features", "means", "scales", "quats", "map0", "map1", "pos"] + list(names)
+    for label, g, w in zip(labels, got, want):
+        torch.testing.assert_close(g.cpu(), w, atol=1e-9, rtol=1e-8, msg=label)
+
+def test_mask_behind_and_outside(device):
+    """Points behind a camera or outside its image are masked; points inside are not."""
+    Ks, vm = _cameras(torch.float32, device, V=1)  # camera at (4, 0, 0.5) looking at the origin
+    pts = torch.tensor([[[0.0, 0.0, 0.0], [8.0, 0.0, 0.5], [0.0, 0.0, 6.0], [0.0, 10.0, 0.0]]], device=device)
+    uvn, mask = project_to_unit(pts, Ks, vm, image_size=IMAGE, eps=1e-5)
+    assert mask.tolist() == [[[True, False, False, False]]]
+    assert torch.isfinite(uvn).all()
+
+
+def test_masked_softmax_zero_weight_and_all_missed_rows(device):
+    """Masked entries weigh 0, valid ones sum to 1 per group, all-missed rows are 0 with finite grads."""
+    logits = torch.randn(3, 2, 2, 4, 2, device=device, requires_grad=True)
+    mask = torch.rand(3, 2, 2, 4, 2, device=device) > 0.5
+    mask[0] = True
+    mask[1, :, :, :, 0] = False  # group 0 of query 1 misses everything
+    mask[2] = False
+    w = masked_joint_softmax(logits, mask)
+    assert (w[~mask] == 0).all()
+    sums = w.sum(dim=(1, 2, 3))
+    torch.testing.assert_close(sums[0], torch.ones(2, device=device))
+    assert sums[1, 0] == 0 and sums[2].abs().max() == 0
+    (w * torch.randn_like(w)).sum().backward()
+    assert torch.isfinite(logits.grad).all()
+    assert (logits.grad[~mask] == 0).all()
+
+
+def test_all_missed_queries_give_residual_only_and_finite_grads(device):
+    """Queries seen by no camera output proj(0) + feature, and every gradient stays finite."""
+    cfg = MultiViewDeformableAttentionConfig(embed_dims=8, num_groups=2, num_learnable=2)
+    m = _module(cfg, torch.float32, device)
+    Ks, vm = _cameras(torch.float32, device)
+    feats, means, scales, quats = _queries(3, 8, torch.float32, device, far=3)
+    means.requires_grad_(True)
+    fmap = torch.randn(3, 8, 6, 8, device=device, requires_grad=True)
+    out = m(feats, means, scales, quats, [fmap], Ks, vm, image_size=IMAGE)
+    torch.testing.assert_close(out, feats + m.aggregation.output_proj.bias)
+    out.square().sum().backward()
+    for t in [means.grad, fmap.grad] + [p.grad for p in m.parameters() if p.grad is not None]:
+        assert torch.isfinite(t).all()
+
+
+def test_pixel_centre_convention(device):
+    """A point projecting to pixel centre (i + 0.5, j + 0.5) reads exactly that pixel at stride 1."""
+    H, W = IMAGE
+    fmap = torch.arange(H * W, dtype=torch.float64, device=device).reshape(1, 1, H, W)
+    i, j = torch.tensor([0, 7, 39], device=device), torch.tensor([0, 12, 29], device=device)
+    uvn = torch.stack([(i.double() + 0.5) / W, (j.double() + 0.5) / H], -1).reshape(1, 3, 1, 2)
+    weights = torch.ones(3, 1, 1, 1, 1, dtype=torch.float64, device=device)
+    out = sample_multiview([fmap], uvn, weights)
+    torch.testing.assert_close(out[:, 0], (j * W + i).double(), atol=1e-9, rtol=0)
+
+
+def test_gradcheck_float64_tiny():
+    """float64 gradcheck through key points, projection, softmax and bilinear sampling."""
+    cfg = MultiViewDeformableAttentionConfig(embed_dims=4, num_groups=2, num_learnable=1)
+    m = _module(cfg, torch.float64, "cpu")
+    Ks, vm = _cameras(torch.float64, "cpu", V=2)
+    feats, means, scales, quats = _queries(2, 4, torch.float64, "cpu")
+    fmap = torch.randn(2, 4, 3, 4, dtype=torch.float64)
+    args = [t.requires_grad_(True) for t in (feats, means, scales, quats, fmap)]
+
+    def fn(f, mu, s, q, fm):
+        return m(f, mu, s, q, [fm], Ks, vm, image_size=IMAGE)
+
+    assert torch.autograd.gradcheck(fn, args, eps=1e-6, atol=1e-5, fast_mode=True)
+
+
+def test_attn_drop_only_in_training():
+    """attn_drop changes the output in training mode and is inactive in eval mode."""
+    cfg = MultiViewDeformableAttentionConfig(embed_dims=8, num_groups=2, attn_drop=0.5)
+    m = _module(cfg, torch.float32, "cpu")
+    Ks, vm = _cameras(torch.float32, "cpu")
+    feats, means, scales, quats = _queries(6, 8, torch.float32, "cpu")
+    fmap = [torch.randn(3, 8, 6, 8)]
+    a = m(feats, means, scales, quats, fmap, Ks, vm, image_size=IMAGE)
+    torch.testing.assert_close(a, m(feats, means, scales, quats, fmap, Ks, vm, image_size=IMAGE))
+    m.train()
+    assert not torch.allclose(a, m(feats, means, scales, quats, fmap, Ks, vm, image_size=IMAGE))
+
+
+@pytest.mark.parametrize(
+    "kwargs,field",
+    [({"num_groups": 3}, "num_groups"), ({"residual": "mul"}, "residual"), ({"attn_drop": 1.0}, "attn_drop"),
+     ({"num_learnable": -1}, "num_learnable"), ({"depth_eps": 0.0}, "depth_eps")],
+)
+def test_bad_config_names_field(kwargs, field):
+    """Invalid config values raise an error naming the field."""
+    with pytest.raises((ValueError, TypeError), match=field):
+        MultiViewDeformableAttentionConfig(**kwargs)
+
+
+def test_bad_inputs_name_argument():
+    """Wrong shapes, level counts and image sizes raise errors naming the argument."""
+    m = MultiViewDeformableAttention(MultiViewDeformableAttentionConfig(embed_dims=8, num_groups=2))
+    Ks, vm = _cameras(torch.float32, "cpu")
+    feats, means, scales, quats = _queries(2, 8, torch.float32, "cpu")
+    fmap = [torch.randn(3, 8, 6, 8)]
+    with pytest.raises(ValueError, match="quats_wxyz"):
+        m(feats, means, scales, quats[:, :3], fmap, Ks, vm, image_size=IMAGE)
+    with pytest.raises(ValueError, match="feature_maps"):
+        m(feats, means, scales, quats, fmap * 2, Ks, vm, image_size=IMAGE)
+    with pytest.raises(ValueError, match=r"feature_maps\[0\]"):
+        m(feats, means, scales, quats, [torch.randn(2, 8, 6, 8)], Ks, vm, image_size=IMAGE)
+    with pytest.raises(ValueError, match="image_size"):
+        m(feats, means, scales, quats, fmap, Ks, vm, image_size=(30,))
+    with pytest.raises(TypeError, match="config"):
+        MultiViewDeformableAttention(nn.Linear(2, 2))
+
+
+def test_value_channels_projection():
+    """value_channels != embed_dims adds a 1x1 projection: equal to attending the projected maps."""
+    cfg = MultiViewDeformableAttentionConfig(embed_dims=8, num_groups=2, value_channels=5)
+    m = _module(cfg, torch.float64, "cpu")
+    Ks, vm = _cameras(torch.float64, "cpu")
+    feats, means, scales, quats = _queries(3, 8, torch.float64, "cpu")
+    fmap = torch.randn(3, 5, 6, 8, dtype=torch.float64)
+    out = m(feats, means, scales, quats, [fmap], Ks, vm, image_size=IMAGE)
+    projected = m.aggregation.value_proj(fmap)
+    plain = MultiViewDeformableAttention(MultiViewDeformableAttentionConfig(embed_dims=8, num_groups=2)).double().eval()
+    unexpected = plain.load_state_dict(m.state_dict(), strict=False).unexpected_keys
+    assert sorted(unexpected) == ["aggregation.value_proj.bias", "aggregation.value_proj.weight"]
+    torch.testing.assert_close(out, plain(feats, means, scales, quats, [projected], Ks, vm, image_size=IMAGE))
+    with pytest.raises(ValueError, match=r"feature_maps\[0\]"):
+        MultiViewDeformableAttention(cfg)(feats.float(), means.float(), scales.float(), quats.float(),
+                                          [projected.float()], Ks.float(), vm.float(), image_size=IMAGE)

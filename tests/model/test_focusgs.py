@@ -1,0 +1,124 @@
+"""Tests for focusgs_warp.model.focusgs (the assembled model and its comparison rows)."""
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from focusgs_warp.data.sample import Sample, Views
+from focusgs_warp.geometry import look_at_viewmat
+from focusgs_warp.model.focusgs import FocusGS, FocusGSConfig, QuerySource
+from focusgs_warp.model.presets import ROWS, preset, scaled_queries
+from focusgs_warp.model.volume_branch import VolumeBranchConfig
+
+YAWS = (0.0, -55.0, 55.0, 180.0, 110.0, -110.0)
+
+
+def tiny_sample(height=32, width=64, seed=0) -> Sample:
+    """Six surround cameras, random images, a depth map with one vertical discontinuity per view."""
+    g = torch.Generator().manual_seed(seed)
+    vms = torch.stack([look_at_viewmat((0.0, 0.0, 1.5), (-math.sin(math.radians(y)) * 10, math.cos(math.radians(y)) * 10, 1.5))
+                       for y in YAWS])
+    K = torch.tensor([[0.8 * width, 0.0, width / 2], [0.0, 0.8 * width, height / 2], [0.0, 0.0, 1.0]]).repeat(6, 1, 1)
+    depth = torch.full((6, height, width), 10.0)
+    depth[:, :, width // 3: width // 2] = 4.0
+    views = Views(images=torch.rand(6, height, width, 3, generator=g), Ks=K, viewmats=vms, depths=depth)
+    return Sample(key=f"tiny{seed}", inputs=views, targets=views, pseudo_depth=depth,
+                  pseudo_conf=torch.ones(6, height, width), novel=[False] * 6)
+
+
+def tiny_config(row: str, n_queries=200) -> FocusGSConfig:
+    cfg = preset(row, scale="cpu", n_queries=n_queries, n_blocks=2)
+    if cfg.volume is not None:
+        cfg = dataclasses.replace(cfg, volume=VolumeBranchConfig.tiny(pixel_feature_channels=32, channels=16, value_channels=64))
+    return cfg
+
+
+def test_paper_gaussian_counts_without_running():
+    """At 6 x 224 x 400: 537,600 base; FocusGS +60k = 597,600; Omni-like 2,307,072 (about 4x more)."""
+    focus = preset("focusgs").gaussian_counts(6, 224, 400)
+    omni = preset("omni_like").gaussian_counts(6, 224, 400)
+    base = preset("pixel_baseline").gaussian_counts(6, 224, 400)
+    assert base["total"] == 537_600 and focus["total"] == 597_600 and omni["total"] == 2_307_072
+    assert omni["volume"] == 1_769_472
+    assert 1 - focus["total"] / omni["total"] == pytest.approx(0.741, abs=1e-3)
+    assert scaled_queries(60_000, 112, 200) == 15_000
+
+
+@pytest.mark.parametrize("row", ["pixel_baseline", "focusgs", "random_completion", "mask_rgb_edge", "omni_like"])
+def test_rows_produce_their_gaussian_counts(row):
+    """Each row's forward gives the counts its config promises at a tiny size."""
+    torch.manual_seed(0)
+    cfg = tiny_config(row)
+    recon = FocusGS(cfg).eval()(tiny_sample())
+    want = cfg.gaussian_counts(6, 32, 64)
+    assert recon.counts() == want
+    assert torch.isfinite(recon.gaussians.means).all()
+
+
+def test_queries_lie_on_lifted_segments_of_the_manifold():
+    """FocusGS anchors are on rays of masked pixels, within Delta of their depth, before refinement."""
+    from focusgs_warp.model import queries
+    from focusgs_warp.model.focusgs import Reconstruction
+    from focusgs_warp.ops import rasterize  # noqa: F401  (ops package import)
+    from focusgs_warp.geometry import project_points
+
+    cfg = tiny_config("focusgs", n_queries=500)
+    sample = tiny_sample()
+    model = FocusGS(cfg).eval()
+    with torch.no_grad():
+        pix_depth = sample.pseudo_depth
+        recon = Reconstruction(base=model(sample).base, depth=pix_depth)
+    anchors = queries.sample_anchors(cfg, recon, sample, torch.Generator().manual_seed(1))
+    assert anchors.shape == (500, 3) and not recon.used_fallback
+    uv, z, valid = project_points(anchors, sample.inputs.Ks, sample.inputs.viewmats)
+    H, W = 32, 64
+    # every anchor projects into some view onto a masked pixel, at a depth within d +- Delta of that pixel
+    ok = torch.zeros(500, dtype=torch.bool)
+    for v in range(6):
+        x, y = uv[v, :, 0].floor().long(), uv[v, :, 1].floor().long()
+        inside = valid[v] & (x >= 0) & (x < W) & (y >= 0) & (y < H)
+        xi, yi = x.clamp(0, W - 1), y.clamp(0, H - 1)
+        d = pix_depth[v, yi, xi]
+        delta = cfg.ambiguity.kappa_rel * d + cfg.ambiguity.kappa_abs
+        ok |= inside & recon.mask[v, yi, xi] & ((z[v] - d).abs() <= delta + 1e-3)
+    assert ok.float().mean() > 0.99
+
+
+def test_gradients_reach_every_parameter_group():
+    """One loss on base and completion Gaussians gives gradients to backbone, pixel and completion."""
+    torch.manual_seed(0)
+    model = FocusGS(tiny_config("focusgs")).train()
+    recon = model(tiny_sample(), generator=torch.Generator().manual_seed(0))
+    g = recon.gaussians
+    loss = g.means.square().mean() + g.colors.mean() + g.opacities.mean() + g.scales.mean() + g.quats.sum()
+    loss.backward()
+    for name in ("backbone", "pixel", "completion"):
+        grads = [p.grad for n, p in model.named_parameters() if n.startswith(name + ".") and p.requires_grad]
+        assert grads and any(gr is not None and gr.abs().sum() > 0 for gr in grads), name
+
+
+def test_deterministic_with_seed():
+    """Same seed and sample -> identical reconstruction (eval mode seeds sampling from the key)."""
+    outs = []
+    for _ in range(2):
+        torch.manual_seed(3)
+        model = FocusGS(tiny_config("focusgs")).eval()
+        with torch.no_grad():
+            outs.append(model(tiny_sample()).gaussians.means)
+    torch.testing.assert_close(outs[0], outs[1], rtol=0, atol=0)
+
+
+def test_all_rows_have_presets_and_bad_configs_fail():
+    """Every row builds; mismatched channels and unknown rows raise errors naming the field."""
+    for row in ROWS:
+        preset(row, scale="cpu")
+    with pytest.raises(ValueError, match="row: expected one of"):
+        preset("nope")
+    cfg = preset("focusgs", scale="cpu")
+    with pytest.raises(ValueError, match="pixel.in_channels"):
+        dataclasses.replace(cfg, pixel=dataclasses.replace(cfg.pixel, in_channels=32))
+    with pytest.raises(ValueError):
+        dataclasses.replace(cfg, query_source="bogus")
+    assert dataclasses.replace(cfg, query_source="oracle").query_source is QuerySource.ORACLE
