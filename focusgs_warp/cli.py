@@ -18,6 +18,10 @@ COMMANDS: dict[str, dict[str, tuple[str, str]]] = {
         "sparse-conv": ("focusgs_warp.bench.sparse_conv", "sparse conv map build/forward/backward medians (Warp vs dense conv3d)"),
         "model": ("focusgs_warp.bench.model", "latency and memory of each comparison row, batch 1"),
     },
+    "demo": {"": ("focusgs_warp.demo", "scene -> reconstruct with the shipped checkpoint -> novel views, metrics, USD/PLY")},
+    "train": {"": ("focusgs_warp.train.cli_train", "train a model from a run config (CPU, CUDA, torchrun)")},
+    "eval": {"": ("focusgs_warp.eval.cli_eval", "PSNR/SSIM/LPIPS/PCC, Gaussian counts and latency of a checkpoint")},
+    "render": {"": ("focusgs_warp.eval.cli_render", "render a sample's novel views as PNGs and a GIF")},
     "export": {"": ("focusgs_warp.io.cli_export", "convert Gaussians between INRIA PLY and OpenUSD")},
     "scenes": {
         "generate": ("focusgs_warp.data.cli_scenes", "write a procedural driving scene (USD)"),

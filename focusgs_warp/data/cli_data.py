@@ -5,11 +5,27 @@ from __future__ import annotations
 import argparse
 
 
+def _resolution(text: str):
+    """'224x400' -> the named rig size; any other 'HxW' -> (H, W) ints."""
+    from focusgs_warp.data.rig import RESOLUTIONS
+
+    if text in RESOLUTIONS:
+        return text
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW like 224x400, got {text!r}") from None
+    if h < 16 or w < 16:
+        raise argparse.ArgumentTypeError(f"expected H, W >= 16, got {text!r}")
+    return (h, w)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", nargs="+", required=True, help="USD scenes from `focusgs scenes generate`")
     parser.add_argument("--out", required=True, help="dataset root (the split goes in OUT/SPLIT/)")
     parser.add_argument("--split", required=True, choices=("train", "val", "test"))
-    parser.add_argument("--resolution", default="224x400", choices=("224x400", "112x200"), help="HxW")
+    parser.add_argument("--resolution", default="224x400", type=_resolution,
+                        help="HxW: the rig's 1600x900 calibration scaled exactly (224x400, 112x200, 56x100, ...)")
     parser.add_argument("--samples-per-scene", type=int, default=8, help="bins per scene (default 8)")
     parser.add_argument("--seed", type=int, default=0, help="placement / pseudo-depth seed (default 0)")
     parser.add_argument("--spp", type=int, default=4, help="RGB samples per pixel (default 4)")

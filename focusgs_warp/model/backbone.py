@@ -20,7 +20,35 @@ from torchvision.ops import FeaturePyramidNetwork, FrozenBatchNorm2d
 
 from focusgs_warp.checks import check_tensor
 
+class TinyTrunk(nn.Module):
+    """A ResNet-shaped 4-stage CNN (16/32/64/128 channels, strides 4-32, ~0.3 M parameters) for the
+    demo checkpoint and CPU tests: same attribute names as a torchvision ResNet, so the FPN wiring and
+    weight loading treat it alike. Not a pretrained architecture."""
+
+    def __init__(self, *, weights=None, norm_layer=nn.BatchNorm2d) -> None:
+        super().__init__()
+        if weights is not None:
+            raise ValueError("weights: the tiny trunk has no published weights")
+        self.conv1 = nn.Conv2d(3, 16, 3, stride=2, padding=1, bias=False)
+        self.bn1 = norm_layer(16)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
+
+        def stage(c_in, c_out, stride):
+            return nn.Sequential(nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False), norm_layer(c_out),
+                                 nn.ReLU(inplace=True), nn.Conv2d(c_out, c_out, 3, padding=1, bias=False),
+                                 norm_layer(c_out), nn.ReLU(inplace=True))
+
+        self.layer1 = stage(16, 16, 1)
+        self.layer2 = stage(16, 32, 2)
+        self.layer3 = stage(32, 64, 2)
+        self.layer4 = stage(64, 128, 2)
+        self.fc = nn.Identity()
+        self.avgpool = nn.Identity()
+
+
 RESNETS = {
+    "tiny": (TinyTrunk, (16, 32, 64, 128)),
     "resnet18": (torchvision.models.resnet18, (64, 128, 256, 512)),
     "resnet34": (torchvision.models.resnet34, (64, 128, 256, 512)),
     "resnet50": (torchvision.models.resnet50, (256, 512, 1024, 2048)),
@@ -73,6 +101,11 @@ class BackboneConfig:
     def paper(weights_path: str | None = None) -> "BackboneConfig":
         """ResNet-50 + FPN-128, frozen BN (Omni-Scene / FocusGS setting)."""
         return BackboneConfig(name="resnet50", fpn_channels=128, weights_path=weights_path, frozen_bn=True)
+
+    @staticmethod
+    def tiny() -> "BackboneConfig":
+        """The demo / test trunk: :class:`TinyTrunk` + FPN 32 (a checkpoint of a few MB)."""
+        return BackboneConfig(name="tiny", fpn_channels=32, frozen_bn=False)
 
     @staticmethod
     def light() -> "BackboneConfig":

@@ -6,7 +6,8 @@ Rows: ``pixel_baseline`` (a), ``depth_init`` (b), ``random_completion`` (c), ``f
 ``mask_random``, ``mask_rgb_edge``, ``mask_oracle``, ``no_self_context``, ``no_cross_view``,
 ``omni_like``. The paper setting is 224x400, ResNet-50 + FPN 128, N_q = 60,000, 4 blocks; the CPU
 setting is 112x200 or smaller, ResNet-18 + FPN 64, a light U-Net, 64-channel completion and
-N_q = 60,000 * (112*200)/(224*400) = 15,000 (the same queries per pixel).
+N_q = 60,000 * (112*200)/(224*400) = 15,000 (the same queries per pixel). The ``tiny`` setting (the
+demo checkpoint, 56x100) uses a 0.3 M-parameter CNN trunk + FPN 32 and N_q = 3,750.
 """
 
 from __future__ import annotations
@@ -34,6 +35,16 @@ def _base(scale: str, n_queries: int | None) -> FocusGSConfig:
     if scale == "paper":
         return FocusGSConfig(backbone=BackboneConfig.paper(), pixel=PixelBranchConfig.paper(),
                              completion=CompletionConfig(n_queries=n_queries or 60_000))
+    if scale == "tiny":
+        c = 32
+        attention = MultiViewDeformableAttentionConfig(embed_dims=c, num_groups=4, num_learnable=2)
+        pixel = PixelBranchConfig(in_channels=c, channels=32, unet_channels=(32, 48, 64), attn_sr_ratios=(0, 4, 2),
+                                  num_heads=2, norm_groups=8)
+        return FocusGSConfig(
+            backbone=BackboneConfig.tiny(), pixel=pixel,
+            completion=CompletionConfig(n_queries=n_queries or scaled_queries(60_000, 56, 100), embed_dims=c,
+                                        n_blocks=4, attention=attention, voxel_size=0.5),
+        )
     if scale == "cpu":
         c = 64
         attention = MultiViewDeformableAttentionConfig(embed_dims=c, num_groups=4, num_learnable=2)
@@ -42,14 +53,18 @@ def _base(scale: str, n_queries: int | None) -> FocusGSConfig:
             completion=CompletionConfig(n_queries=n_queries or scaled_queries(60_000, 112, 200), embed_dims=c,
                                         n_blocks=4, attention=attention, voxel_size=0.5),
         )
-    raise ValueError(f"scale: expected 'paper' or 'cpu', got {scale!r}")
+    raise ValueError(f"scale: expected 'paper', 'cpu' or 'tiny', got {scale!r}")
 
 
 def _volume(scale: str) -> VolumeBranchConfig:
     if scale == "paper":
         return VolumeBranchConfig()
-    # CPU: the same 100 x 100 x 15 m range at a quarter of the resolution per axis in x/y
-    return VolumeBranchConfig(grid=(48, 48, 8), channels=64, num_heads=4, ffn_dims=128, pixel_feature_channels=32,
+    # Smaller scales keep the paper's ratio of Gaussians, FocusGS / Omni-like = 597,600 / 2,307,072 = 0.26:
+    # the same 100 x 100 x 15 m range with fewer x/y cells (cpu 96x96x16, tiny 48x48x16).
+    if scale == "tiny":
+        return VolumeBranchConfig(grid=(48, 48, 16), channels=32, num_heads=2, ffn_dims=64, pixel_feature_channels=32,
+                                  pos_dims=(12, 12, 8))
+    return VolumeBranchConfig(grid=(96, 96, 16), channels=64, num_heads=4, ffn_dims=128, pixel_feature_channels=32,
                               pos_dims=(24, 24, 16))
 
 

@@ -1,0 +1,52 @@
+"""``focusgs eval --checkpoint CKPT [--data ROOT] [--split test]``: metrics JSON + markdown table."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a checkpoint written by focusgs train")
+    parser.add_argument("--data", default=None, help="dataset root (default: the run config's data.root)")
+    parser.add_argument("--split", default=None, help="split (default: the run config's data.eval_split)")
+    parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
+    parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N samples")
+    parser.add_argument("--warmup", type=int, default=2, help="samples left out of the latency medians")
+    parser.add_argument("--vgg-weights", default=None, help="local VGG16 weights for LPIPS")
+    parser.add_argument("--out", default=None, help="JSON path (default: next to the checkpoint); .md beside it")
+
+
+def lpips_or_none(vgg_weights):
+    from focusgs_warp.eval.metrics import LpipsMetric
+
+    metric = LpipsMetric(vgg_weights=vgg_weights)
+    return (metric, "") if metric.available else (None, f"unavailable ({metric.reason})")
+
+
+def main(args) -> int:
+    import dataclasses
+
+    import torch
+
+    from focusgs_warp.bench.common import write_json
+    from focusgs_warp.eval.evaluate import evaluate
+    from focusgs_warp.train.run import default_device, model_from_checkpoint, open_dataset
+
+    device = torch.device(args.device) if args.device else default_device()
+    model, cfg, _ = model_from_checkpoint(args.checkpoint, device=device)
+    data = dataclasses.replace(cfg.data, root=args.data) if args.data else cfg.data
+    dataset = open_dataset(data, args.split or data.eval_split)
+    n = len(dataset) if args.limit is None else min(args.limit, len(dataset))
+    lpips_fn, note = lpips_or_none(args.vgg_weights)
+    if lpips_fn is not None:
+        lpips_fn = lpips_fn.to(device)
+    result = evaluate(model, (dataset[i] for i in range(n)), device=device, warmup=args.warmup,
+                      lpips_fn=lpips_fn, lpips_note=note)
+    out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.checkpoint)), "eval.json")
+    write_json(out, {"checkpoint": os.path.abspath(args.checkpoint), "row": cfg.row, **result.to_dict()})
+    table = result.markdown(title=f"{cfg.row} ({os.path.basename(args.checkpoint)})")
+    with open(os.path.splitext(out)[0] + ".md", "w") as f:
+        f.write(table + "\n")
+    print(table)
+    return 0

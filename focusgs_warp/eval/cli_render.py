@@ -1,0 +1,72 @@
+"""``focusgs render --checkpoint CKPT --out DIR``: novel views of one sample as PNGs and a GIF."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a checkpoint written by focusgs train")
+    parser.add_argument("--data", default=None, help="dataset root (default: the run config's data.root)")
+    parser.add_argument("--split", default=None, help="split (default: data.eval_split)")
+    parser.add_argument("--index", type=int, default=0, help="sample index in the split")
+    parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
+    parser.add_argument("--out", required=True, help="output folder")
+
+
+def save_views(rgb, names, folder: str) -> list[str]:
+    """Write [V, H, W, 3] images in [0, 1] as PNGs (atomically) and a GIF of them; returns the paths."""
+    import cv2
+    import numpy as np
+    from PIL import Image
+
+    os.makedirs(folder, exist_ok=True)
+    frames, paths = [], []
+    for img, name in zip(rgb, names):
+        arr = (img.detach().clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
+        path = os.path.join(folder, f"{name.replace('@', '_')}.png")
+        ok, buf = cv2.imencode(".png", arr[..., ::-1])
+        if not ok:
+            raise RuntimeError(f"{path}: PNG encoding failed")
+        _write_bytes_atomic(path, buf.tobytes())
+        frames.append(Image.fromarray(arr))
+        paths.append(path)
+    if frames:
+        gif = os.path.join(folder, "views.gif")
+        tmp = gif + ".tmp"
+        frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=300, loop=0)
+        os.replace(tmp, gif)
+        paths.append(gif)
+    return paths
+
+
+def _write_bytes_atomic(path: str, data: bytes) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def main(args) -> int:
+    import dataclasses
+
+    import torch
+
+    from focusgs_warp.train.objective import render
+    from focusgs_warp.train.run import default_device, model_from_checkpoint, open_dataset
+
+    device = torch.device(args.device) if args.device else default_device()
+    model, cfg, _ = model_from_checkpoint(args.checkpoint, device=device)
+    data = dataclasses.replace(cfg.data, root=args.data) if args.data else cfg.data
+    dataset = open_dataset(data, args.split or data.eval_split)
+    sample = dataset[args.index].to(device)
+    with torch.no_grad():
+        recon = model(sample)
+        novel = [i for i, n in enumerate(sample.novel) if n] or list(range(sample.targets.count))
+        views = sample.targets.select(novel)
+        out = render(recon.gaussians, views)
+    names = views.names or [f"view{i:02d}" for i in range(views.count)]
+    for p in save_views(out.rgb, names, args.out):
+        print(p)
+    return 0

@@ -1,0 +1,74 @@
+"""``focusgs train --config configs/<scale>/<row>.yaml [key.path=value ...]``.
+
+CPU or CUDA (``--device``, default the best available); multi-GPU / multi-node under ``torchrun``
+(NCCL on GPUs, Gloo on CPU), e.g. ``torchrun --nproc_per_node 2 -m focusgs_warp.cli train --config ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="run config YAML (see configs/)")
+    parser.add_argument("--device", default=None, help="auto | cpu | cuda (overrides trainer.device)")
+    parser.add_argument("--resume", nargs="?", const=True, default=False,
+                        help="continue from the latest checkpoint in trainer.out_dir, or from the given file")
+    parser.add_argument("overrides", nargs="*", help="config overrides, e.g. trainer.max_steps=200")
+
+
+def make_loss_fn(objective):
+    """Average the objective over the samples of a batch (a list of Samples)."""
+    def loss_fn(model, batch):
+        total, scalars = None, {}
+        for sample in batch:
+            loss, s = objective(model, sample)
+            total = loss if total is None else total + loss
+            for k, v in s.items():
+                scalars[k] = scalars.get(k, 0.0) + v / len(batch)
+        return total / len(batch), scalars
+    return loss_fn
+
+
+def preview(model, batch) -> dict:
+    """First target view's render, its depth and the first input view's query mask."""
+    from focusgs_warp.train.logging import normalize_image
+    from focusgs_warp.train.objective import render
+
+    sample = batch[0]
+    recon = model(sample)
+    out = render(recon.gaussians, sample.targets.select([0]))
+    images = {"render": out.rgb[0].clamp(0, 1).permute(2, 0, 1), "target": sample.targets.images[0].permute(2, 0, 1),
+              "depth": normalize_image(out.depth[0])}
+    if recon.mask is not None:
+        images["mask"] = recon.mask[0].float()
+    return images
+
+
+def main(args) -> int:
+    import dataclasses
+
+    from focusgs_warp.config import to_dict
+    from focusgs_warp.model.focusgs import FocusGS
+    from focusgs_warp.train.distributed import cleanup, setup_distributed
+    from focusgs_warp.train.losses import FocusGSLoss
+    from focusgs_warp.train.objective import Objective
+    from focusgs_warp.train.run import load_run_config, open_dataset
+    from focusgs_warp.train.trainer import Trainer
+
+    cfg = load_run_config(args.config, args.overrides)
+    if args.device is not None:
+        cfg = dataclasses.replace(cfg, trainer=dataclasses.replace(cfg.trainer, device=args.device))
+    info = setup_distributed(cfg.trainer.device)
+    try:
+        dataset = open_dataset(cfg.data, cfg.data.train_split)
+        model = FocusGS(cfg.model)
+        objective = Objective(FocusGSLoss(cfg.loss).to(info.device))
+        trainer = Trainer(model, dataset, make_loss_fn(objective), cfg.trainer, collate_fn=list, preview_fn=preview,
+                          config_dict=to_dict(cfg), dist_info=info)
+        result = trainer.fit(resume=args.resume)
+        if info.rank == 0:
+            print(f"finished at step {result.step} (interrupted={result.interrupted}); checkpoint: {result.checkpoint}")
+    finally:
+        cleanup()
+    return 0
