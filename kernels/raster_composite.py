@@ -75,6 +75,13 @@ def _build(scalar, warp_sum):
         tx = tile - ty * tiles_x
         return wp.vec4i(img, tile, tx * TILE + local % TILE, ty * TILE + local // TILE)
 
+    @wp.func
+    def offset_and_sigma(m: vec2, c: vec3, px: scalar, py: scalar) -> vec3:
+        # (dx, dy, sigma) with d = mean2d - pixel centre, sigma = 0.5 d^T conic d
+        dx = m[0] - px
+        dy = m[1] - py
+        return vec3(dx, dy, scalar(0.5) * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy)
+
     @wp.kernel
     def raster_composite_fwd(
         tile_start: wp.array(dtype=int),
@@ -113,11 +120,8 @@ def _build(scalar, warp_sum):
         for j in range(tile_start[slot], tile_end[slot]):
             pair = pair_ids[j]
             n = pair % n_gaussians
-            m = means2d[pair]
             c = conics[pair]
-            dx = m[0] - px
-            dy = m[1] - py
-            sigma = scalar(0.5) * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy
+            sigma = offset_and_sigma(means2d[pair], c, px, py)[2]
             if sigma < scalar(0.0):
                 continue
             alpha = wp.min(scalar(ALPHA_MAX), opacities[n] * wp.exp(-sigma))
@@ -198,11 +202,11 @@ def _build(scalar, warp_sum):
             j = top - step
             pair = pair_ids[j]
             n = pair % n_gaussians
-            m = means2d[pair]
             c = conics[pair]
-            dx = m[0] - px
-            dy = m[1] - py
-            sigma = scalar(0.5) * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy
+            off = offset_and_sigma(means2d[pair], c, px, py)
+            dx = off[0]
+            dy = off[1]
+            sigma = off[2]
             vis = wp.exp(-sigma)
             o = opacities[n]
             alpha = wp.min(scalar(ALPHA_MAX), o * vis)
