@@ -22,7 +22,6 @@ PIL's LANCZOS) and linear when enlarging.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +30,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from focusgs_warp.data._camera_io import _read_json
 from focusgs_warp.data.sample import Sample, Views
 
 IMAGE_SHAPE = (256, 256)
@@ -59,15 +59,6 @@ class Re10kScene:
     @property
     def count(self) -> int:
         return int(self.cameras.shape[0])
-
-
-def _read_json(path: Path):
-    if not path.is_file():
-        raise FileNotFoundError(f"missing file: {path}")
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
 
 
 def _check_scene(item, where: str, path: Path) -> Re10kScene:
