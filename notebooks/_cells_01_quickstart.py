@@ -4,12 +4,13 @@ CELLS = [
     ("md", r"""
 # 01 · Quickstart: scene → sample → FocusGS → novel views → USD / PLY
 
-This notebook runs the whole FocusGS pipeline once, on CPU, at the small benchmark resolution (112×200):
+This notebook runs the whole FocusGS pipeline once, on CPU, at the demo checkpoint's resolution (56×100):
 
 1. generate a procedural street scene (a USD stage) and build **one benchmark sample** from it
    (6 input cameras at frame 0, 18 target views: 12 novel + the 6 inputs);
-2. reconstruct it with `FocusGS` (CPU preset): pixel-aligned base Gaussians `G_base` plus `N_q` targeted
-   completion Gaussians `G_comp` placed on the depth-discontinuity manifold;
+2. reconstruct it with `FocusGS` and the small checkpoint shipped in the package (`focusgs_warp/assets/demo.pt`,
+   trained by `focusgs train`, see `docs/demo_checkpoint.md`): pixel-aligned base Gaussians `G_base` plus `N_q`
+   targeted completion Gaussians `G_comp` placed on the depth-discontinuity manifold;
 3. render the 18 target views, score them (PSNR, SSIM, depth PCC);
 4. export the reconstruction as OpenUSD (`UsdVol.ParticleField3DGaussianSplat`, base and completion as separate
    prims, the six input cameras) and as an INRIA 3DGS PLY, and validate the stage.
@@ -57,7 +58,7 @@ def show_png(path, image_bgr):
 
 `generate_scene(seed, path)` writes a procedural street (Z-up, metres; the ego path and moving cars are stored in the
 stage). Seed 1 reproduces `scenes/street_0001.usda` byte for byte. `build_dataset` then ray-casts one "bin" of the ego
-path at 112×200 (1 sample per pixel here to keep it fast; the benchmark uses 4) and writes the sample folder
+path at the checkpoint's resolution (1 sample per pixel here to keep it fast; the benchmark uses 4) and writes the sample folder
 (PNG targets, cameras, GT depth, pseudo depth); `BenchmarkDataset` reads it back as a `Sample`.
 """),
     ("code", r"""
@@ -73,7 +74,12 @@ ego = read_ego_path(scene_path)
 print(f"scene {Path(scene_path).name}: {mesh.triangles.shape[0]} triangles, "
       f"ego path {ego.length:.1f} m at {ego.speed:.1f} m/s")
 
-build_dataset([scene_path], OUT / "data", split="test", resolution="112x200", samples_per_scene=1, spp=1,
+from focusgs_warp.demo import ASSET
+from focusgs_warp.train.run import model_from_checkpoint
+
+model, run_config, ckpt = model_from_checkpoint(ASSET, device=DEVICE)  # the shipped demo checkpoint
+RESOLUTION = tuple(run_config.data.resolution)  # the resolution it was trained at (56x100)
+build_dataset([scene_path], OUT / "data", split="test", resolution=RESOLUTION, samples_per_scene=1, spp=1,
               device=DEVICE, progress=False)
 dataset = BenchmarkDataset(OUT / "data", "test")
 sample = dataset[0].to(DEVICE)
@@ -86,30 +92,13 @@ show_png(OUT / "inputs.png", np.concatenate([np.concatenate([to_uint8(im) for im
     ("md", r"""
 ## 2. Reconstruct with FocusGS
 
-`preset("focusgs", scale="cpu")` is the paper's full model at CPU scale (ResNet-18 + FPN 64, light U-Net, 64-channel
-completion). We lower `N_q` to 4,000 queries here (the CPU preset's default is 15,000) to keep the demo quick.
-
-**About the weights.** If a trained checkpoint exists at `checkpoints/demo.pt` (a `focusgs_warp.train.checkpoint`
-file) it is loaded. Otherwise the model is **untrained** (random weights): the base Gaussians still sit at the
-pseudo depth (depth initialisation), so the geometry is plausible, but colours and shapes are random, and the images
-and scores below say nothing about FocusGS's quality. The point of this notebook is the pipeline, not the numbers.
+The model was rebuilt from the run config stored in the checkpoint (`tiny` scale: a 0.3 M-parameter CNN trunk +
+FPN 32, a light cross-view U-Net, 3,750 completion queries, 4 blocks) and its weights loaded. It was trained for
+minutes on CPU on three other procedural streets, so expect blurry but recognisable novel views, not the
+paper's quality: the point of this notebook is the pipeline.
 """),
     ("code", r"""
-from focusgs_warp.model.focusgs import FocusGS
-from focusgs_warp.model.presets import preset
-
-config = preset("focusgs", scale="cpu", n_queries=4000)
-model = FocusGS(config).to(DEVICE).eval()
-checkpoint = Path(focusgs_warp.__file__).resolve().parent.parent / "checkpoints" / "demo.pt"
-if checkpoint.is_file():
-    from focusgs_warp.train.checkpoint import load_checkpoint
-    info = load_checkpoint(checkpoint, model=model, restore_rng=False)
-    print(f"loaded {checkpoint} (step {info.step})")
-    TRAINED = True
-else:
-    print(f"no checkpoint at {checkpoint}: using an UNTRAINED model (random weights)")
-    TRAINED = False
-
+print(f"checkpoint {Path(ASSET).name}: row {run_config.row}, step {ckpt['step']}, trained at {RESOLUTION}")
 t0 = time.perf_counter()
 with torch.no_grad():
     recon = model(sample)
@@ -142,8 +131,6 @@ rows = [{"views": name, "count": int(sel.sum()), "PSNR dB": float(view_psnr[sel]
          "SSIM": float(view_ssim[sel].mean())} for name, sel in (("novel", novel), ("input", ~novel))]
 _ = print_table(rows, ["views", "count", "PSNR dB", "SSIM"])
 print(f"depth PCC (all target views): {float(pcc(out.depth, sample.target_rel_depth)):.3f}")
-if not TRAINED:
-    print("(untrained model: these numbers only show that the pipeline runs)")
 """),
     ("code", r"""
 # top: ground truth, middle: render, bottom: rendered depth (turbo colour map, near = red) for three novel views
