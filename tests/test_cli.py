@@ -42,3 +42,16 @@ def test_bench_raster_writes_json(tmp_path):
                  "--out", out]) == 0
     rows = json.load(open(out))["rows"]
     assert rows[0]["case"] == "a" and rows[0]["fwd_ms"] > 0 and rows[0]["scaled_down_by"] == 4000
+
+
+def test_demo_reconstructs_with_the_shipped_checkpoint(tmp_path):
+    """focusgs demo writes 12 novel views, a GIF, a valid USD stage and a PLY with the shipped checkpoint."""
+    from focusgs_warp.io import import_gaussians, import_ply, validate_stage
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--device", "cpu"]) == 0
+    assert len(list((out / "novel").glob("*.png"))) == 12 and (out / "novel" / "views.gif").is_file()
+    assert validate_stage(str(out / "reconstruction.usdc")) == []
+    parts = import_gaussians(str(out / "reconstruction.usdc"))
+    assert sorted(p.rsplit("/", 1)[-1] for p in parts) == ["Base", "Completion"]
+    assert import_ply(str(out / "reconstruction.ply")).count == sum(g.count for g in parts.values())
