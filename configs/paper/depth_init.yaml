@@ -47,6 +47,7 @@ model:
     - 50.0
     - 50.0
     - 12.0
+    learned_mask_weight: 0.1
   completion: null
   query_source: manifold
   volume: null

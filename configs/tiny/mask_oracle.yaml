@@ -45,6 +45,7 @@ model:
     - 50.0
     - 50.0
     - 12.0
+    learned_mask_weight: 0.1
   completion:
     n_queries: 3750
     n_blocks: 4

@@ -7,7 +7,8 @@ structure completion (G_comp)] and/or [an Omni-Scene-like triplane volume branch
 Rows of the paper are config switches, not forks (presets in :mod:`focusgs_warp.model.presets`):
 (a) pixel baseline: ``pixel.use_depth_init=False``, ``completion=None``; (b) + depth init;
 (c) + random structure completion: ``query_source="random_volume"``; (d) FocusGS: ``"manifold"``;
-mask variants ``random_mask`` / ``rgb_edge`` / ``oracle``; w/o self-context / cross-view through
+mask variants ``random_mask`` / ``rgb_edge`` / ``oracle`` / ``learned`` (a small head on the pixel
+features, trained with BCE towards the oracle error mask of the base render); w/o self-context / cross-view through
 ``completion.use_self_context`` / ``use_cross_view``; Omni-like: ``volume=VolumeBranchConfig()``.
 """
 
@@ -37,6 +38,7 @@ class QuerySource(str, Enum):
     RANDOM_MASK = "random_mask"  # a random 2D mask with the manifold's density, lifted
     RGB_EDGE = "rgb_edge"  # Canny edges of the input images (dilated like the manifold), lifted
     ORACLE = "oracle"  # top-error pixels of the base render versus the input images, lifted
+    LEARNED = "learned"  # a small head on the pixel features predicts the mask (trained towards the oracle mask)
 
 
 @dataclass(frozen=True)
@@ -57,12 +59,15 @@ class AmbiguityConfig:
     """Oracle mask: this fraction of highest-error pixels per view."""
     volume_range: tuple[float, float, float, float, float, float] = (-50.0, -50.0, -3.0, 50.0, 50.0, 12.0)
     """Box for ``random_volume`` queries, (x0, y0, z0, x1, y1, z1) [m] (Omni-Scene's pc_range)."""
+    learned_mask_weight: float = 0.1
+    """``learned`` source: weight of the head's BCE loss towards the oracle error mask."""
 
     def __post_init__(self) -> None:
         check_finite_float("tau_g", self.tau_g, minimum=0.0)
         check_finite_float("kappa_rel", self.kappa_rel, minimum=0.0)
         check_finite_float("kappa_abs", self.kappa_abs, minimum=0.0)
         check_finite_float("oracle_top_fraction", self.oracle_top_fraction, minimum=0.0, strict=True)
+        check_finite_float("learned_mask_weight", self.learned_mask_weight, minimum=0.0)
         if self.oracle_top_fraction > 1:
             raise ValueError(f"oracle_top_fraction: expected a fraction in (0, 1], got {self.oracle_top_fraction}")
         lo, hi = self.volume_range[:3], self.volume_range[3:]
@@ -125,6 +130,7 @@ class Reconstruction:
         n_segments: number of lifted segments (0 when the fallback was used or no lifting).
         used_fallback: True when the mask was empty and queries came from all pixels' segments.
         anchors: the sampled query anchors [Q, 3] before refinement, or None.
+        mask_logits: the learned mask head's logits [V, H, W] (``learned`` source only), or None.
     """
 
     base: Gaussians
@@ -135,6 +141,7 @@ class Reconstruction:
     n_segments: int = 0
     used_fallback: bool = False
     anchors: torch.Tensor | None = None
+    mask_logits: torch.Tensor | None = None
 
     @property
     def extra(self) -> Gaussians | None:
@@ -171,6 +178,10 @@ class FocusGS(nn.Module):
         self.pixel = PixelBranch(config.pixel)
         self.completion = TargetedCompletion(config.completion) if config.completion is not None else None
         self.volume = VolumeBranch(config.volume) if config.volume is not None else None
+        self.mask_head = None
+        if config.completion is not None and config.query_source is QuerySource.LEARNED:
+            w = config.pixel.unet_channels[0]
+            self.mask_head = nn.Sequential(nn.Conv2d(w, 16, 3, padding=1), nn.GELU(), nn.Conv2d(16, 1, 1))
 
     def forward(self, sample: Sample, *, generator: torch.Generator | None = None) -> Reconstruction:
         """Reconstruct one sample from its input views.
@@ -184,6 +195,8 @@ class FocusGS(nn.Module):
         pix = self.pixel(levels[0], Ks=views.Ks, viewmats=views.viewmats, height=H, width=W,
                          pseudo_depth=sample.pseudo_depth, pseudo_conf=sample.pseudo_conf)
         recon = Reconstruction(base=pix.gaussians, depth=pix.depth)
+        if self.mask_head is not None:
+            recon.mask_logits = self.mask_head(pix.features)[:, 0]
         if self.completion is not None:
             if generator is None and not self.training:
                 generator = torch.Generator().manual_seed(zlib.crc32(sample.key.encode()))

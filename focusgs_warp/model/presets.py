@@ -3,7 +3,7 @@
 ``preset(row, scale="paper" | "cpu")`` returns a :class:`FocusGSConfig`; ``configs/*.yaml`` mirror these.
 
 Rows: ``pixel_baseline`` (a), ``depth_init`` (b), ``random_completion`` (c), ``focusgs`` (d),
-``mask_random``, ``mask_rgb_edge``, ``mask_oracle``, ``no_self_context``, ``no_cross_view``,
+``mask_random``, ``mask_rgb_edge``, ``mask_learned``, ``mask_oracle``, ``no_self_context``, ``no_cross_view``,
 ``omni_like``. The paper setting is 224x400, ResNet-50 + FPN 128, N_q = 60,000, 4 blocks; the CPU
 setting is 112x200 or smaller, ResNet-18 + FPN 64, a light U-Net, 64-channel completion and
 N_q = 60,000 * (112*200)/(224*400) = 15,000 (the same queries per pixel). The ``tiny`` setting (the
@@ -22,7 +22,7 @@ from focusgs_warp.model.pixel_branch import PixelBranchConfig
 from focusgs_warp.model.volume_branch import VolumeBranchConfig
 
 ROWS = ("pixel_baseline", "depth_init", "random_completion", "focusgs", "mask_random", "mask_rgb_edge",
-        "mask_oracle", "no_self_context", "no_cross_view", "omni_like")
+        "mask_learned", "mask_oracle", "no_self_context", "no_cross_view", "omni_like")
 PAPER_PIXELS = 224 * 400
 
 
@@ -84,7 +84,8 @@ def preset(row: str, *, scale: str = "paper", n_queries: int | None = None, n_bl
     if row == "omni_like":
         return replace(cfg, completion=None, volume=_volume(scale))
     sources = {"random_completion": QuerySource.RANDOM_VOLUME, "mask_random": QuerySource.RANDOM_MASK,
-               "mask_rgb_edge": QuerySource.RGB_EDGE, "mask_oracle": QuerySource.ORACLE}
+               "mask_rgb_edge": QuerySource.RGB_EDGE, "mask_oracle": QuerySource.ORACLE,
+               "mask_learned": QuerySource.LEARNED}
     if row == "no_self_context":
         comp = replace(comp, use_self_context=False)
     if row == "no_cross_view":

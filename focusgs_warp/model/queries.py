@@ -31,7 +31,14 @@ def query_mask(config, recon, sample: Sample, generator) -> torch.Tensor:
         return masks.rgb_edge_mask(sample.inputs.images, kernel_size=amb.kernel_size)
     if source is QuerySource.ORACLE:
         return _oracle_mask(recon, sample, amb.oracle_top_fraction)
+    if source is QuerySource.LEARNED:
+        return recon.mask_logits.detach() > 0  # sigmoid(logit) > 0.5
     raise ValueError(f"query_source: {source.value!r} has no 2D mask")
+
+
+def oracle_target(recon, sample: Sample, top_fraction: float) -> torch.Tensor:
+    """The oracle error mask of G_base at the input views (the learned head's training target)."""
+    return _oracle_mask(recon, sample, top_fraction)
 
 
 def _oracle_mask(recon, sample: Sample, top_fraction: float) -> torch.Tensor:

@@ -8,6 +8,7 @@
 - The mask is the one the queries were lifted from (the ambiguity manifold for FocusGS, the variant's
   mask for the mask rows, the manifold for random-volume queries); for the Omni-like row it is
   Omni-Scene's: input pixels whose pseudo-depth point lies inside the volume range.
+- The ``learned`` mask row adds ``learned_mask_weight * BCE(head logits, oracle error mask of G_base)``.
 """
 
 from __future__ import annotations
@@ -80,4 +81,18 @@ class Objective:
             conf = sample.pseudo_conf
             kwargs = dict(comp_rgb=extra.rgb, comp_target_rgb=sample.inputs.images, comp_depth=extra.depth,
                           comp_target_depth=sample.pseudo_depth, ambiguity_mask=mask, depth_weights=conf)
-        return self.loss(full.rgb, sample.targets.images, **kwargs)
+        terms = self.loss(full.rgb, sample.targets.images, **kwargs)
+        if recon.mask_logits is not None:
+            terms = self._learned_mask_term(model, recon, sample, terms)
+        return terms
+
+    def _learned_mask_term(self, model, recon, sample: Sample, terms: dict) -> dict:
+        """BCE of the learned mask head towards the oracle error mask of G_base at the input views."""
+        from focusgs_warp.model.queries import oracle_target
+
+        amb = getattr(model, "module", model).config.ambiguity
+        target = oracle_target(recon, sample, amb.oracle_top_fraction).to(recon.mask_logits.dtype)
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(recon.mask_logits, target)
+        terms = dict(terms, mask_bce=bce)
+        terms["total"] = terms["total"] + amb.learned_mask_weight * bce
+        return terms

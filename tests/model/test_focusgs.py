@@ -46,7 +46,8 @@ def test_paper_gaussian_counts_without_running():
     assert scaled_queries(60_000, 112, 200) == 15_000
 
 
-@pytest.mark.parametrize("row", ["pixel_baseline", "focusgs", "random_completion", "mask_rgb_edge", "omni_like"])
+@pytest.mark.parametrize("row", ["pixel_baseline", "focusgs", "random_completion", "mask_rgb_edge", "mask_learned",
+                                 "omni_like"])
 def test_rows_produce_their_gaussian_counts(row):
     """Each row's forward gives the counts its config promises at a tiny size."""
     torch.manual_seed(0)

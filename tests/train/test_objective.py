@@ -34,6 +34,16 @@ def test_objective_terms_for_focusgs_and_pixel_rows():
     assert torch.isfinite(loss2)
 
 
+def test_learned_mask_head_is_trained_towards_the_oracle_mask():
+    """The learned-mask row adds a BCE term whose gradient reaches the mask head; its mask feeds the queries."""
+    torch.manual_seed(0)
+    model = FocusGS(tiny_config("mask_learned")).train()
+    loss, scalars = Objective(FocusGSLoss(NO_LPIPS))(model, tiny_sample())
+    assert scalars["mask_bce"] > 0 and scalars["count_completion"] == 200
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.mask_head.parameters())
+
+
 def test_volume_range_mask_keeps_points_inside_the_box():
     """A box around the rig keeps near pixels (4 m) and drops far ones (10 m) when it is 6 m wide."""
     sample = tiny_sample()
