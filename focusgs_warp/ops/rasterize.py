@@ -113,8 +113,8 @@ def rasterize(
     image_range = torch.tensor(ranges, dtype=torch.int32, device=means.device).repeat_interleave(v, dim=0)
     binning = impl.bin_tiles(means2d_flat.detach(), extents, depths.detach(), image_view, image_range, n,
                              width, height)
-    rgb, depth, alpha = impl.Composite.apply(
-        means2d.reshape(v * n, 2), conics, depths, opacities, colors, backgrounds.repeat(len(ranges), 1), binning, width, height)
+    rgb, depth, alpha = impl.Composite.apply(means2d.reshape(v * n, 2), conics, depths, opacities, colors,
+                                             backgrounds.repeat(len(ranges), 1), binning, width, height)
 
     lead = (len(ranges), v) if gaussian_ranges is not None else (v,)
     rgb = rgb.reshape(*lead, height, width, 3)
