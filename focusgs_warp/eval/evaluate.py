@@ -10,6 +10,10 @@ Protocol (Omni-Scene's, ``shared/reference/protocols_and_baselines.md`` 1.8-1.9)
 - LPIPS is reported as null with the reason when its VGG weights are not available locally.
 - Latency: CUDA-synchronised wall clock after ``warmup`` samples, batch 1: reconstruction (backbone ->
   all Gaussians), render per view, and total for all target views.
+- Mask diagnostics (rows whose queries come from a 2D mask): recall / precision / IoU of that mask against
+  the oracle error mask of the same model's G_base rendered at the input views (top
+  ``ambiguity.oracle_top_fraction`` error pixels per view; paper Tab. "ambiguity masks against high-error
+  regions"), pooled over the pixels of a sample's views, averaged over samples; computed after the timings.
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ class EvalResult:
     latency_ms: dict[str, float]
     device: str
     lpips_note: str = ""
+    mask: dict[str, float | None] | None = None
+    """Mean recall / precision / IoU / fraction of the query mask against the oracle error mask, or None."""
     per_sample: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -54,6 +60,10 @@ class EvalResult:
                   f"total {c['total']:.0f}",
                   f"Latency (median ms): reconstruction {t['reconstruction']:.1f}, render/view {t['render_per_view']:.2f}, "
                   f"total {t['total']:.1f}"]
+        if self.mask is not None:
+            m = self.mask
+            lines.append(f"Query mask vs oracle error mask: recall {f(m['recall'])}, precision {f(m['precision'])}, "
+                         f"IoU {f(m['iou'])} (mask covers {f(m['fraction'])} of the input pixels)")
         if self.lpips_note:
             lines.append(f"LPIPS: {self.lpips_note}")
         return "\n".join(lines)
@@ -94,12 +104,32 @@ def evaluate_sample(model, sample, *, lpips_fn=None) -> dict:
     views = sample.targets.count
     row["latency_ms"] = {"reconstruction": (t1 - t0) * 1e3, "render_per_view": (t2 - t1) * 1e3 / views,
                          "total": (t2 - t0) * 1e3}
+    row["mask"] = _mask_scores(model, recon, sample)
     return row
+
+
+def _mask_scores(model, recon, sample) -> dict[str, float] | None:
+    """The query mask scored against the oracle error mask of this model's G_base (None without a 2D mask)."""
+    from focusgs_warp.eval.masks import mask_scores
+    from focusgs_warp.model.focusgs import QuerySource
+    from focusgs_warp.model.queries import oracle_target
+
+    config = getattr(model, "config", None)
+    if recon.mask is None or config is None or recon.used_fallback or config.query_source is QuerySource.RANDOM_VOLUME:
+        return None  # no mask, or queries that do not come from it (row (c) draws them in the volume)
+    s = mask_scores(recon.mask, oracle_target(recon, sample, config.ambiguity.oracle_top_fraction))
+    return {"recall": s.overall_recall, "precision": s.overall_precision, "iou": s.overall_iou,
+            "fraction": float(recon.mask.float().mean())}
 
 
 def _mean(rows, key, metric):
     vals = [r[key][metric] for r in rows if r[key] is not None and r[key].get(metric) is not None]
     return statistics.fmean(vals) if vals else None
+
+
+def _mean_mask(rows) -> dict[str, float | None] | None:
+    scored = [r["mask"] for r in rows if r.get("mask") is not None]
+    return {k: statistics.fmean(m[k] for m in scored) for k in scored[0]} if scored else None
 
 
 def evaluate(model, samples, *, device, warmup: int = 2, lpips_fn=None, lpips_note: str = "") -> EvalResult:
@@ -122,5 +152,6 @@ def evaluate(model, samples, *, device, warmup: int = 2, lpips_fn=None, lpips_no
         latency_ms={k: statistics.median(r["latency_ms"][k] for r in timed) for k in timed[0]["latency_ms"]},
         device=device_name(device),
         lpips_note=lpips_note,
+        mask=_mean_mask(rows),
         per_sample=rows,
     )
