@@ -244,6 +244,10 @@ class StructuralCompensation(nn.Module):
 
     def forward(self, features, embed, origin_means) -> Gaussians:
         out = self.head(self.mlp(features + embed))
+        with torch.autocast(device_type=out.device.type, enabled=False):  # Gaussians in full precision
+            return self._decode(out.to(origin_means.dtype), origin_means)
+
+    def _decode(self, out, origin_means) -> Gaussians:
         lo, hi = self.scale_range
         means = origin_means + torch.tanh(out[:, 0:3]) * self.unit_xyz.to(out.dtype)
         scales = lo + (hi - lo) * torch.sigmoid(out[:, 3:6])

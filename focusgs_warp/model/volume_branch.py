@@ -361,6 +361,12 @@ class VolumeDecoder(nn.Module):
             else:
                 raws.append(self._rows(h0, h1, hw, zh, wz))
         raw = torch.cat(raws, 0)
+        with torch.autocast(device_type=raw.device.type, enabled=False):  # Gaussians in full precision
+            return self._decode(raw.to(torch.promote_types(raw.dtype, torch.float32)))
+
+    def _decode(self, raw: torch.Tensor) -> Gaussians:
+        cfg = self.config
+        H = cfg.grid[0]
         g = cfg.gaussians_per_voxel
         vs2 = 2.0 * raw.new_tensor(cfg.voxel_size)
         centres = self.centres(0, H, device=raw.device, dtype=raw.dtype).repeat_interleave(g, 0)

@@ -394,6 +394,11 @@ class SparseConv3d(nn.Module):
                                             kernel_sizes=(self.kernel_size,))
         elif isinstance(geometry, VoxelGeometry) and not math.isclose(geometry.voxel_size, self.voxel_size):
             raise ValueError(f"geometry: voxel_size {geometry.voxel_size} differs from this layer's {self.voxel_size}")
+        if torch.is_autocast_enabled(features.device.type) and features.dtype in (torch.float16, torch.bfloat16):
+            # the Warp kernels run in float32/64: under autocast the layer computes in its weight's dtype,
+            # as autocast does for its float32 ops; outside autocast a dtype mismatch stays an error
+            with torch.autocast(device_type=features.device.type, enabled=False):
+                return sparse_conv3d(geometry, features.to(self.weight.dtype), self.weight, self.bias)
         return sparse_conv3d(geometry, features, self.weight, self.bias)
 
     def extra_repr(self) -> str:

@@ -277,3 +277,22 @@ def test_bad_inputs_raise_clear_errors(device):
     with pytest.raises(ValueError, match="algo"):
         sparse_conv3d(geom, torch.randn(10, 5, device=device), torch.randn(27, 5, 2, device=device), algo="tile")
     assert isinstance(geom, VoxelGeometry)
+
+
+def test_layer_under_autocast_computes_in_its_weight_dtype():
+    """Under (CPU bf16) autocast a reduced-precision input runs in float32 and matches the float32 call on the
+    same rounded input; outside autocast the same input is a dtype error naming the argument."""
+    torch.manual_seed(0)
+    layer = SparseConv3d(4, 3, 3, voxel_size=0.5)
+    pos = torch.rand(40, 3) * 3
+    geom = build_voxel_geometry(pos, voxel_size=0.5, kernel_sizes=(3,))
+    feats = torch.randn(geom.num_points, 4).to(torch.bfloat16).requires_grad_()
+    with torch.autocast(device_type="cpu", dtype=torch.bfloat16):
+        out = layer(geom, feats)
+    want = layer(geom, feats.detach().float())
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, want)
+    out.sum().backward()
+    assert feats.grad is not None and feats.grad.dtype == torch.bfloat16
+    with pytest.raises(TypeError, match="features"):
+        layer(geom, feats)

@@ -69,3 +69,25 @@ def test_tiny_overfit_loss_falls():
         losses.append(float(loss.detach()))
     first, last = sum(losses[:3]) / 3, sum(losses[-3:]) / 3
     assert last < 0.75 * first, losses
+
+
+def test_objective_runs_under_autocast_with_full_precision_gaussians():
+    """Mixed precision (trainer.amp): under autocast every Gaussian set and the Warp ops stay in float32.
+
+    CPU autocast (bfloat16) stands in for CUDA's float16 here: it makes the same layers emit reduced
+    precision, which the float32/64-only Warp kernels (sparse conv, rasterizer) must never receive.
+    """
+    torch.manual_seed(0)
+    sample = tiny_sample()
+    obj = Objective(FocusGSLoss(NO_LPIPS))
+    for row in ("focusgs", "omni_like"):
+        model = FocusGS(tiny_config(row)).train()
+        with torch.autocast(device_type="cpu", dtype=torch.bfloat16):
+            recon = model(sample)
+            loss, _ = obj(model, sample)
+        for name, part in recon.parts().items():
+            assert part.means.dtype == torch.float32 and part.scales.dtype == torch.float32, (row, name)
+        assert torch.isfinite(loss), row
+        loss.backward()
+        grads = [p.grad for p in model.parameters() if p.grad is not None]
+        assert grads and all(torch.isfinite(g).all() for g in grads), row
