@@ -12,7 +12,8 @@ split. The tables go to docs/results/tables_<scale>.md / .json with the command,
 main comparison, ablation (a)-(d), completion blocks w/o self-/cross-view aggregation, mask variants with
 recall / precision / IoU against the oracle error mask, query count and block count. A table is written when
 at least one of its rows was run; the N_q and block tables look for rows named ``nq<N>`` and ``blocks<N>``
-beside ``focusgs`` (whose own N_q and block count fill its line).
+beside ``focusgs`` (whose own N_q and block count fill its line), and a repeat table pairs ``<row>_seed<N>``
+with ``<row>``.
 """
 
 from __future__ import annotations
@@ -139,6 +140,12 @@ def tables(results: dict[str, dict], steps: int, schedule: int, scale: str, comm
             ordered = sorted(names + ["focusgs"], key=key)
             lines += [f"### {'Query count N_q' if what == 'N_q' else 'Completion block count'}", "",
                       *_quality_table(results, ordered, first=what), ""]
+    seeds = [n for n in results if re.fullmatch(r".+_seed\d+", n)]
+    if seeds:
+        bases = [b for b in dict.fromkeys(n.rsplit("_seed", 1)[0] for n in seeds) if b in results]
+        names = [n for b in bases for n in [b] + sorted(x for x in seeds if x.rsplit("_seed", 1)[0] == b)]
+        lines += ["### Repeats with another trainer.seed (data order, query sampling; same initial weights)", "",
+                  *_quality_table(results, names), ""]
     lines += ["LPIPS: " + (any_r.get("lpips_note") or "see JSON")]
     return "\n".join(lines) + "\n"
 
