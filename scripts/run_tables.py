@@ -57,7 +57,8 @@ def train(scale: str, name: str, config: str, overrides: list[str], steps: int, 
     if os.path.exists(target):
         return out
     cmd = [sys.executable, "-m", "focusgs_warp.cli", "train", "--config", f"configs/{scale}/{config}.yaml",
-           f"trainer.max_steps={schedule}", f"trainer.out_dir={out}", "trainer.progress_bar=false", *overrides]
+           f"trainer.max_steps={schedule}", f"trainer.out_dir={out}", "trainer.progress_bar=false",
+           "trainer.keep_checkpoints=null", *overrides]  # keep every checkpoint: a later resume must not rotate STEPS out
     if os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir):
         cmd.append("--resume")
     print("+", " ".join(cmd), flush=True)
