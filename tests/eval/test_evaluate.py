@@ -1,8 +1,5 @@
 """evaluate_sample / evaluate: the query-mask diagnostics against the oracle error mask."""
 
-import importlib.util
-import pathlib
-
 import numpy as np
 import pytest
 import torch
@@ -11,11 +8,7 @@ from focusgs_warp.eval.evaluate import evaluate, evaluate_sample
 from focusgs_warp.model.focusgs import FocusGS
 from focusgs_warp.reference.rasterize import rasterize as rasterize_reference
 
-_spec = importlib.util.spec_from_file_location(
-    "model_fixtures", pathlib.Path(__file__).parents[1] / "model" / "test_focusgs.py")
-_fixtures = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_fixtures)
-tiny_sample, tiny_config = _fixtures.tiny_sample, _fixtures.tiny_config
+from tiny_model import tiny_config, tiny_sample
 
 
 def _numpy_oracle(render: np.ndarray, gt: np.ndarray, fraction: float) -> np.ndarray:

@@ -1,38 +1,14 @@
 """Tests for focusgs_warp.model.focusgs (the assembled model and its comparison rows)."""
 
 import dataclasses
-import math
 
 import pytest
 import torch
 
-from focusgs_warp.data.sample import Sample, Views
-from focusgs_warp.geometry import look_at_viewmat
-from focusgs_warp.model.focusgs import FocusGS, FocusGSConfig, QuerySource
+from focusgs_warp.model.focusgs import FocusGS, QuerySource
 from focusgs_warp.model.presets import ROWS, preset, scaled_queries
-from focusgs_warp.model.volume_branch import VolumeBranchConfig
 
-YAWS = (0.0, -55.0, 55.0, 180.0, 110.0, -110.0)
-
-
-def tiny_sample(height=32, width=64, seed=0) -> Sample:
-    """Six surround cameras, random images, a depth map with one vertical discontinuity per view."""
-    g = torch.Generator().manual_seed(seed)
-    vms = torch.stack([look_at_viewmat((0.0, 0.0, 1.5), (-math.sin(math.radians(y)) * 10, math.cos(math.radians(y)) * 10, 1.5))
-                       for y in YAWS])
-    K = torch.tensor([[0.8 * width, 0.0, width / 2], [0.0, 0.8 * width, height / 2], [0.0, 0.0, 1.0]]).repeat(6, 1, 1)
-    depth = torch.full((6, height, width), 10.0)
-    depth[:, :, width // 3: width // 2] = 4.0
-    views = Views(images=torch.rand(6, height, width, 3, generator=g), Ks=K, viewmats=vms, depths=depth)
-    return Sample(key=f"tiny{seed}", inputs=views, targets=views, pseudo_depth=depth,
-                  pseudo_conf=torch.ones(6, height, width), novel=[False] * 6)
-
-
-def tiny_config(row: str, n_queries=200) -> FocusGSConfig:
-    cfg = preset(row, scale="cpu", n_queries=n_queries, n_blocks=2)
-    if cfg.volume is not None:
-        cfg = dataclasses.replace(cfg, volume=VolumeBranchConfig.tiny(pixel_feature_channels=32, channels=16, value_channels=64))
-    return cfg
+from tiny_model import tiny_config, tiny_sample
 
 
 def test_paper_gaussian_counts_without_running():

@@ -1,8 +1,6 @@
 """Tests for focusgs_warp.train.objective (render + FocusGS loss) and a tiny overfit run."""
 
 import dataclasses
-import importlib.util
-import pathlib
 
 import torch
 
@@ -11,11 +9,7 @@ from focusgs_warp.model.presets import preset
 from focusgs_warp.train.losses import FocusGSLoss, LossConfig
 from focusgs_warp.train.objective import Objective, volume_range_mask
 
-_spec = importlib.util.spec_from_file_location(
-    "model_fixtures", pathlib.Path(__file__).parents[1] / "model" / "test_focusgs.py")
-_fixtures = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_fixtures)
-tiny_sample, tiny_config = _fixtures.tiny_sample, _fixtures.tiny_config
+from tiny_model import tiny_config, tiny_sample
 
 NO_LPIPS = LossConfig(lambda_lpips=0.0, lambda_comp_lpips=0.0)
 
