@@ -69,7 +69,7 @@ def bench_row(row: str, scale: str, height: int, width: int, device, repeats: in
     sample = synthetic_sample(height, width, device=device)
     if torch.device(device).type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    runs = [evaluate_sample(model, sample) for _ in range(repeats + 1)][1:]  # first run warms up / compiles
+    runs = [evaluate_sample(model, sample, score_mask=False) for _ in range(repeats + 1)][1:]  # first run warms up / compiles
     lat = {k: statistics.median(r["latency_ms"][k] for r in runs) for k in runs[0]["latency_ms"]}
     counts = runs[0]["counts"]
     del model

@@ -81,8 +81,12 @@ def _scores(pred, target, lpips_fn) -> dict[str, float | None]:
 
 
 @torch.no_grad()
-def evaluate_sample(model, sample, *, lpips_fn=None) -> dict:
-    """Metrics, counts and timings of one sample (on the model's device)."""
+def evaluate_sample(model, sample, *, lpips_fn=None, score_mask: bool = True) -> dict:
+    """Metrics, counts and timings of one sample (on the model's device).
+
+    ``score_mask=False`` skips the query-mask diagnostics (an extra G_base render at the input views), e.g.
+    in latency / memory benchmarks.
+    """
     device = sample.inputs.images.device
     _sync(device)
     t0 = time.perf_counter()
@@ -104,7 +108,7 @@ def evaluate_sample(model, sample, *, lpips_fn=None) -> dict:
     views = sample.targets.count
     row["latency_ms"] = {"reconstruction": (t1 - t0) * 1e3, "render_per_view": (t2 - t1) * 1e3 / views,
                          "total": (t2 - t0) * 1e3}
-    row["mask"] = _mask_scores(model, recon, sample)
+    row["mask"] = _mask_scores(model, recon, sample) if score_mask else None
     return row
 
 
@@ -114,8 +118,8 @@ def _mask_scores(model, recon, sample) -> dict[str, float] | None:
     from focusgs_warp.model.focusgs import QuerySource
     from focusgs_warp.model.queries import oracle_target
 
-    config = getattr(model, "config", None)
-    if recon.mask is None or config is None or recon.used_fallback or config.query_source is QuerySource.RANDOM_VOLUME:
+    config = model.config
+    if recon.mask is None or recon.used_fallback or config.query_source is QuerySource.RANDOM_VOLUME:
         return None  # no mask, or queries that do not come from it (row (c) draws them in the volume)
     s = mask_scores(recon.mask, oracle_target(recon, sample, config.ambiguity.oracle_top_fraction))
     return {"recall": s.overall_recall, "precision": s.overall_precision, "iou": s.overall_iou,
