@@ -88,22 +88,16 @@ def _f(v, nd):
     return "n/a" if v is None else f"{v:.{nd}f}"
 
 
-def _quality_table(results: dict[str, dict], names: list[str], first: str = "row") -> list[str]:
+def _quality_table(results: dict[str, dict], names: list[str], first: str = "row", label=None) -> list[str]:
+    label = label or (lambda name: name)
     lines = [f"| {first} | PSNR all | SSIM all | PCC all | PSNR novel | SSIM novel | Gaussians | reconstruction ms | "
              "render ms/view |", "|---|---|---|---|---|---|---|---|---|"]
     for name in names:
         r = results[name]
         a, n, c, t = r["all"], r["novel"], r["counts"], r["latency_ms"]
-        label = name if first == "row" else first_col(name, r, first)
-        lines.append(f"| {label} | {_f(a['psnr'], 2)} | {_f(a['ssim'], 3)} | {_f(a['pcc'], 3)} | {_f(n['psnr'], 2)} | "
+        lines.append(f"| {label(name)} | {_f(a['psnr'], 2)} | {_f(a['ssim'], 3)} | {_f(a['pcc'], 3)} | {_f(n['psnr'], 2)} | "
                      f"{_f(n['ssim'], 3)} | {c['total']:.0f} | {t['reconstruction']:.0f} | {t['render_per_view']:.1f} |")
     return lines
-
-
-def first_col(name: str, r: dict, what: str) -> str:
-    if what == "N_q":
-        return f"{r['counts']['completion']:.0f} ({name})"
-    return f"{r['n_blocks']} ({name})"
 
 
 def _mask_table(results: dict[str, dict], names: list[str]) -> list[str]:
@@ -134,13 +128,14 @@ def tables(results: dict[str, dict], steps: int, schedule: int, scale: str, comm
                   "Recall / precision / IoU of each row's query mask against the top-10 % error pixels of its own "
                   "G_base rendered at the input views (pooled per sample, averaged over samples).", "",
                   *_mask_table(results, masks), ""]
-    for what, prefix in (("N_q", "nq"), ("blocks", "blocks")):
+    sweeps = (("Query count N_q", "N_q", "nq", lambda r: r["counts"]["completion"]),
+              ("Completion block count", "blocks", "blocks", lambda r: r["n_blocks"]))
+    for title, first, prefix, value in sweeps:
         names = [n for n in results if re.fullmatch(prefix + r"\d+", n)]
         if names and "focusgs" in results:
-            key = (lambda n: results[n]["counts"]["completion"]) if what == "N_q" else (lambda n: results[n]["n_blocks"])
-            ordered = sorted(names + ["focusgs"], key=key)
-            lines += [f"### {'Query count N_q' if what == 'N_q' else 'Completion block count'}", "",
-                      *_quality_table(results, ordered, first=what), ""]
+            ordered = sorted(names + ["focusgs"], key=lambda n: value(results[n]))
+            lines += [f"### {title}", "", *_quality_table(results, ordered, first=first,
+                                                         label=lambda n: f"{value(results[n]):.0f} ({n})"), ""]
     seeds = [n for n in results if re.fullmatch(r".+_seed\d+", n)]
     if seeds:
         bases = [b for b in dict.fromkeys(n.rsplit("_seed", 1)[0] for n in seeds) if b in results]
