@@ -12,7 +12,9 @@ split. The tables go to docs/results/tables_<scale>.md / .json with the command,
 main comparison, ablation (a)-(d), completion blocks w/o self-/cross-view aggregation, mask variants with
 recall / precision / IoU against the oracle error mask, query count and block count. A table is written when
 at least one of its rows was run; the N_q and block tables look for rows named ``nq<N>`` and ``blocks<N>``
-beside ``focusgs`` (whose own N_q and block count fill its line), and a repeat table pairs ``<row>_seed<N>``
+beside ``focusgs`` (whose own N_q and block count fill its line), the dilation-kernel table for rows named
+``k<N>`` (e.g. ``k1:focusgs:model.ambiguity.kernel_size=1``, ``k7:...=7``; the paper's Tab. "kernel"), and a
+repeat table pairs ``<row>_seed<N>``
 with ``<row>``.
 """
 
@@ -129,7 +131,8 @@ def tables(results: dict[str, dict], steps: int, schedule: int, scale: str, comm
                   "G_base rendered at the input views (pooled per sample, averaged over samples).", "",
                   *_mask_table(results, masks), ""]
     sweeps = (("Query count N_q", "N_q", "nq", lambda r: r["counts"]["completion"]),
-              ("Completion block count", "blocks", "blocks", lambda r: r["n_blocks"]))
+              ("Completion block count", "blocks", "blocks", lambda r: r["n_blocks"]),
+              ("Dilation kernel size k", "k", "k", lambda r: r["kernel_size"]))
     for title, first, prefix, value in sweeps:
         names = [n for n in results if re.fullmatch(prefix + r"\d+", n)]
         if names and "focusgs" in results:
@@ -146,12 +149,16 @@ def tables(results: dict[str, dict], steps: int, schedule: int, scale: str, comm
     return "\n".join(lines) + "\n"
 
 
-def _n_blocks(out: str, steps: int) -> int | None:
+def _model_config(out: str, steps: int) -> dict:
     import torch
 
     ckpt = torch.load(os.path.join(ROOT, out, "checkpoints", f"step_{steps:08d}.pt"), map_location="cpu",
                       weights_only=False)
-    comp = (ckpt.get("config") or {}).get("model", {}).get("completion")
+    return (ckpt.get("config") or {}).get("model", {})
+
+
+def _n_blocks(model: dict) -> int | None:
+    comp = model.get("completion")
     return None if comp is None else comp.get("n_blocks")
 
 
@@ -174,7 +181,9 @@ def main() -> int:
         if not args.eval_only:
             train(args.scale, name, config, overrides, args.steps, schedule)
         results[name] = evaluate(out, args.steps)
-        results[name]["n_blocks"] = _n_blocks(out, args.steps)
+        model = _model_config(out, args.steps)
+        results[name]["n_blocks"] = _n_blocks(model)
+        results[name]["kernel_size"] = model.get("ambiguity", {}).get("kernel_size")
     command = "python scripts/run_tables.py " + " ".join(sys.argv[1:])
     text = tables(results, args.steps, schedule, args.scale, command)
     os.makedirs(os.path.join(ROOT, "docs", "results"), exist_ok=True)

@@ -5,6 +5,7 @@ model:
     fpn_channels: 64
     weights_path: null
     frozen_bn: false
+    allow_random_init: true
     strict_weights: true
     normalize_input: true
   pixel:
@@ -12,8 +13,9 @@ model:
     channels: 32
     num_views: 6
     use_depth_init: true
-    depth_residual: false
+    depth_residual: true
     depth_residual_max: 0.2
+    fill_depth_holes: true
     depth_input_scale: 20.0
     depth_near: 0.5
     depth_scale: 20.0
@@ -26,17 +28,21 @@ model:
     - 0
     - 4
     - 2
+    attn_scopes: null
     num_heads: 2
     norm_groups: 8
     grad_checkpointing: false
   ambiguity:
     tau_g: 3.0
+    tau_g_reference_width: 400
     kernel_size: 3
     depth_range:
     - 0.0
     - 100.0
     kappa_rel: 0.1
     kappa_abs: 0.5
+    lift_clipped: true
+    query_weighting: pixel
     oracle_top_fraction: 0.1
     volume_range:
     - -50.0
@@ -92,6 +98,9 @@ loss:
   lambda_comp_lpips: 0.05
   lambda_comp_depth: 0.01
   masked_lpips: masked_image
+  comp_views: inputs
+  comp_depth: robust
+  comp_depth_scale: 1.0
   lpips_required: false
   vgg_weights: null
 trainer:
@@ -106,6 +115,7 @@ trainer:
   min_lr_ratio: 0.1
   grad_clip: 1.0
   amp: false
+  precision: fp32
   log_every: 10
   preview_every: 250
   checkpoint_every: 250

@@ -5,6 +5,7 @@ model:
     fpn_channels: 128
     weights_path: null
     frozen_bn: true
+    allow_random_init: false
     strict_weights: true
     normalize_input: true
   pixel:
@@ -12,8 +13,9 @@ model:
     channels: 128
     num_views: 6
     use_depth_init: true
-    depth_residual: false
+    depth_residual: true
     depth_residual_max: 0.2
+    fill_depth_holes: true
     depth_input_scale: 20.0
     depth_near: 0.5
     depth_scale: 20.0
@@ -28,17 +30,21 @@ model:
     - 8
     - 4
     - 2
+    attn_scopes: null
     num_heads: 8
     norm_groups: 32
     grad_checkpointing: false
   ambiguity:
     tau_g: 3.0
+    tau_g_reference_width: 400
     kernel_size: 3
     depth_range:
     - 0.0
     - 100.0
     kappa_rel: 0.1
     kappa_abs: 0.5
+    lift_clipped: true
+    query_weighting: pixel
     oracle_top_fraction: 0.1
     volume_range:
     - -50.0
@@ -57,7 +63,10 @@ loss:
   lambda_comp_lpips: 0.05
   lambda_comp_depth: 0.01
   masked_lpips: masked_image
-  lpips_required: false
+  comp_views: inputs
+  comp_depth: robust
+  comp_depth_scale: 1.0
+  lpips_required: true
   vgg_weights: null
 trainer:
   max_steps: 100000
@@ -71,6 +80,7 @@ trainer:
   min_lr_ratio: 0.1
   grad_clip: 1.0
   amp: false
+  precision: fp32
   log_every: 10
   preview_every: 1000
   checkpoint_every: 5000

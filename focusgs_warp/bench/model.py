@@ -1,26 +1,46 @@
-"""``focusgs bench model``: latency and memory of each comparison row, batch 1.
+"""``focusgs bench model``: per-stage latency and memory of each comparison row, per precision, batch 1.
 
-For every row: reconstruction time (backbone -> all Gaussians), render time per view over the 18
-target views, total, Gaussian counts and peak memory (CUDA: ``max_memory_allocated``; CPU: the
-process's peak resident set, which only grows, so CPU rows are reported in run order). Inputs are
-random images with a synthetic pseudo depth at the chosen resolution and untrained weights: timing
-does not depend on the weights. Default: the paper setting (224x400, ResNet-50) on CUDA; on CPU the
-``cpu`` presets at 112x200 unless ``--scale paper`` is given.
+For every row and precision: the median time of each stage (backbone, pixel branch, queries = ambiguity
+mask + lifting + sampling, completion or volume branch, render of the 18 target views; each bracketed
+by device synchronisation, from a separate instrumented run), the end-to-end reconstruction time and
+render + total (no synchronisation inside), Gaussian counts and peak memory (CUDA:
+``max_memory_allocated``; CPU: the process's peak resident set, which only grows). ``--train-step``
+adds the median time of a whole training step (forward, the FocusGS loss without LPIPS, backward, AdamW)
+at ``--batch`` samples, its it/s and peak memory. Warm-up runs are excluded; medians of ``--repeats``.
+
+Inputs are random images with a layered pseudo depth and untrained weights (timing does not depend on
+them); at paper scale the ResNet-50 loads random weights from a temporary file, so it has the paper's
+frozen BatchNorm. Default: the paper setting (224x400) on CUDA in fp32 and bf16; on CPU the ``cpu``
+presets at 112x200 in fp32. ``--set pixel.attn_scopes=[view,view,joint,joint]`` edits every row's
+model config (dotted paths below ``model``), e.g. to sweep the attention scope.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import statistics
+import time
+from collections import defaultdict
 
 DEFAULT_ROWS = "pixel_baseline,depth_init,focusgs,omni_like"
+STAGES = ("backbone", "pixel", "queries", "completion", "volume", "render")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None, help="cpu or cuda[:i] (default: cuda if available)")
     parser.add_argument("--rows", default=DEFAULT_ROWS, help="comma-separated rows of focusgs_warp.model.presets")
-    parser.add_argument("--scale", choices=("paper", "cpu"), default=None, help="preset scale (default: paper on CUDA, cpu on CPU)")
+    parser.add_argument("--scale", choices=("paper", "cpu", "tiny"), default=None,
+                        help="preset scale (default: paper on CUDA, cpu on CPU)")
     parser.add_argument("--resolution", default=None, help="HxW (default 224x400 for paper, 112x200 for cpu)")
+    parser.add_argument("--precision", default=None, help="comma-separated fp32,bf16 (default: both on CUDA, fp32 on CPU)")
     parser.add_argument("--repeats", type=int, default=None, help="timed runs per row (default 10 GPU, 2 CPU)")
+    parser.add_argument("--warmup", type=int, default=2, help="untimed runs first (compiles, allocator)")
+    parser.add_argument("--train-step", action="store_true", help="also time a training step at --batch samples")
+    parser.add_argument("--batch", type=int, default=2, help="samples per training step (--train-step)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        help="model config override KEY=VALUE below model (repeatable)")
+    parser.add_argument("--tag", default="", help="label written into every row (e.g. the override set)")
     parser.add_argument("--out", default="bench_results/model.json", help="JSON output path")
 
 
@@ -40,8 +60,8 @@ def synthetic_sample(height: int, width: int, *, device, seed: int = 0):
                    viewmats=surround_viewmats(6, dtype=torch.float32, device="cpu"))
     targets = Views(images=torch.rand(18, height, width, 3, generator=g), Ks=K.repeat(18, 1, 1),
                     viewmats=surround_viewmats(18, dtype=torch.float32, device="cpu"))
-    return Sample(key="bench", inputs=inputs, targets=targets, pseudo_depth=depth, pseudo_conf=torch.ones_like(depth),
-                  novel=[True] * 12 + [False] * 6).to(device)
+    return Sample(key=f"bench{seed}", inputs=inputs, targets=targets, pseudo_depth=depth,
+                  pseudo_conf=torch.ones_like(depth), novel=[True] * 12 + [False] * 6).to(device)
 
 
 def _peak_memory_mb(device) -> float:
@@ -54,49 +74,195 @@ def _peak_memory_mb(device) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def bench_row(row: str, scale: str, height: int, width: int, device, repeats: int) -> dict:
-    import statistics
+class StageTimer:
+    """``with timer("name"): ...`` records synchronised wall times [ms] per stage name."""
+
+    def __init__(self, device) -> None:
+        from focusgs_warp.bench.common import synchronize
+
+        self.device, self.sync, self.times = device, synchronize, defaultdict(list)
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        self.sync(self.device)
+        start = time.perf_counter()
+        yield
+        self.sync(self.device)
+        self.times[name].append((time.perf_counter() - start) * 1e3)
+
+    def medians(self) -> dict[str, float]:
+        return {k: statistics.median(v) for k, v in self.times.items()}
+
+
+def model_config(row: str, scale: str, height: int, width: int, overrides, weights_dir: str):
+    """The row's preset at ``height x width`` with ``overrides``; paper trunks get random weights from a file."""
+    import dataclasses
+    import os
+
+    import torch
+    import torchvision
+
+    from focusgs_warp.config import apply_overrides, from_dict, to_dict
+    from focusgs_warp.model.focusgs import FocusGSConfig
+    from focusgs_warp.model.presets import preset, scaled_queries
+
+    cfg = preset(row, scale=scale, n_queries=scaled_queries(60_000, height, width))
+    if overrides:
+        cfg = from_dict(FocusGSConfig, apply_overrides(to_dict(cfg), overrides), path="model")
+    bb = cfg.backbone
+    if bb.weights_path is None and not bb.allow_random_init:
+        path = os.path.join(weights_dir, f"{bb.name}_random.pth")
+        if not os.path.exists(path):
+            torch.save(getattr(torchvision.models, bb.name)(weights=None).state_dict(), path)
+        cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(bb, weights_path=path))
+    return cfg
+
+
+def _infer_once(model, sample, precision, stage=None):
+    import torch
+
+    from focusgs_warp.precision import autocast
+    from focusgs_warp.train.objective import render
+
+    with torch.no_grad(), autocast(sample.inputs.images.device, precision):
+        recon = model(sample, stage=stage)
+        ctx = stage("render") if stage is not None else contextlib.nullcontext()
+        with ctx:
+            render(recon.gaussians, sample.targets)
+    return recon
+
+
+def bench_inference(model, sample, precision: str, device, warmup: int, repeats: int) -> dict:
+    from focusgs_warp.bench.common import time_median_ms
+    from focusgs_warp.precision import autocast
+    from focusgs_warp.train.objective import render
 
     import torch
 
-    from focusgs_warp.eval.evaluate import evaluate_sample
-    from focusgs_warp.model.focusgs import FocusGS
-    from focusgs_warp.model.presets import preset, scaled_queries
+    timer = StageTimer(device)
+    for i in range(warmup + repeats):
+        if i == warmup:
+            timer.times.clear()
+        recon = _infer_once(model, sample, precision, timer)
 
-    n_q = scaled_queries(60_000, height, width)
-    cfg = preset(row, scale=scale, n_queries=n_q)
+    def reconstruct():
+        with torch.no_grad(), autocast(device, precision):
+            return model(sample)
+
+    g = recon.gaussians
+    recon_t = time_median_ms(reconstruct, device=device, warmup=1, repeats=repeats)
+    render_t = time_median_ms(lambda: render(g, sample.targets), device=device, warmup=1, repeats=repeats)
+    total_t = time_median_ms(lambda: _infer_once(model, sample, precision), device=device, warmup=1, repeats=repeats)
+    counts = recon.counts()
+    return dict(stages=timer.medians(), reconstruction_ms=recon_t["median_ms"], render_18_ms=render_t["median_ms"],
+                total_ms=total_t["median_ms"], gaussians=counts["total"], base=counts["base"],
+                extra=counts["completion"] + counts["volume"])
+
+
+def bench_train_step(model, samples, precision: str, device, warmup: int, repeats: int) -> dict:
+    import torch
+
+    from focusgs_warp.bench.common import synchronize
+    from focusgs_warp.precision import autocast
+    from focusgs_warp.train.losses import FocusGSLoss, LossConfig
+    from focusgs_warp.train.objective import Objective
+
+    model.train()
+    objective = Objective(FocusGSLoss(LossConfig(lambda_lpips=0.0, lambda_comp_lpips=0.0)).to(device))
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
+    if torch.device(device).type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    times = []
+    for i in range(warmup + repeats):
+        synchronize(device)
+        start = time.perf_counter()
+        with autocast(device, precision):
+            loss = sum(objective(model, s)[0] for s in samples) / len(samples)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        synchronize(device)
+        if i >= warmup:
+            times.append((time.perf_counter() - start) * 1e3)
+    model.eval()
+    step = statistics.median(times)
+    return dict(train_step_ms=step, train_it_per_s=1e3 / step, train_peak_memory_mb=_peak_memory_mb(device))
+
+
+def bench_row(row: str, precision: str, args, *, scale, height, width, device, repeats, weights_dir) -> dict:
+    import torch
+
+    from focusgs_warp.model.focusgs import FocusGS
+
+    torch.manual_seed(0)
+    cfg = model_config(row, scale, height, width, args.overrides, weights_dir)
     model = FocusGS(cfg).to(device).eval()
     sample = synthetic_sample(height, width, device=device)
     if torch.device(device).type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    runs = [evaluate_sample(model, sample, score_mask=False) for _ in range(repeats + 1)][1:]  # first run warms up / compiles
-    lat = {k: statistics.median(r["latency_ms"][k] for r in runs) for k in runs[0]["latency_ms"]}
-    counts = runs[0]["counts"]
+    out = dict(row=row, precision=precision, tag=args.tag)
+    out.update(bench_inference(model, sample, precision, device, args.warmup, repeats))
+    out["peak_memory_mb"] = _peak_memory_mb(device)
+    if args.train_step:
+        samples = [synthetic_sample(height, width, device=device, seed=s) for s in range(args.batch)]
+        out.update(bench_train_step(model, samples, precision, device, args.warmup + 1, repeats))
+    for name in STAGES:
+        out[f"{name}_ms"] = out["stages"].get(name)
     del model
-    return dict(row=row, gaussians=counts["total"], base=counts["base"], extra=counts["completion"] + counts["volume"],
-                reconstruction_ms=lat["reconstruction"], render_per_view_ms=lat["render_per_view"],
-                total_ms=lat["total"], peak_memory_mb=_peak_memory_mb(device))
+    if torch.device(device).type == "cuda":
+        torch.cuda.empty_cache()
+    return out
 
 
-def main(args) -> int:
+def _parse(args):
     import torch
 
-    from focusgs_warp.bench.common import device_name, environment, print_table, write_json
+    from focusgs_warp.precision import check_precision
 
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device: cuda requested but CUDA is not available (use --device cpu)")
     on_gpu = device.type == "cuda"
     scale = args.scale or ("paper" if on_gpu else "cpu")
-    res = args.resolution or ("224x400" if scale == "paper" else "112x200")
+    res = args.resolution or {"paper": "224x400", "cpu": "112x200", "tiny": "56x100"}[scale]
     try:
         height, width = (int(x) for x in res.lower().split("x"))
     except ValueError:
         raise SystemExit(f"--resolution: expected HxW like 224x400, got {res!r}") from None
+    if height < 1 or width < 1:
+        raise SystemExit(f"--resolution: expected positive sizes, got {res!r}")
+    precisions = [check_precision(p.strip(), name="--precision")
+                  for p in (args.precision or ("fp32,bf16" if on_gpu else "fp32")).split(",") if p.strip()]
     repeats = args.repeats or (10 if on_gpu else 2)
-    rows = [bench_row(r.strip(), scale, height, width, device, repeats) for r in args.rows.split(",") if r.strip()]
-    print(f"focusgs bench model on {device_name(device)}; {scale} presets at {height}x{width}, batch 1, "
-          f"untrained weights, medians of {repeats} runs; render = 18 target views")
-    print_table(rows, ["row", "gaussians", "base", "extra", "reconstruction_ms", "render_per_view_ms", "total_ms",
-                       "peak_memory_mb"])
+    if repeats < 1 or args.warmup < 0 or args.batch < 1:
+        raise SystemExit("--repeats, --batch: expected >= 1; --warmup: expected >= 0")
+    return device, scale, height, width, precisions, repeats
+
+
+def main(args) -> int:
+    import tempfile
+
+    from focusgs_warp.bench.common import device_name, environment, print_table, write_json
+    from focusgs_warp.precision import configure
+
+    device, scale, height, width, precisions, repeats = _parse(args)
+    rows = []
+    with tempfile.TemporaryDirectory() as weights_dir:
+        for precision in precisions:
+            configure(precision)
+            for row in (r.strip() for r in args.rows.split(",") if r.strip()):
+                rows.append(bench_row(row, precision, args, scale=scale, height=height, width=width, device=device,
+                                      repeats=repeats, weights_dir=weights_dir))
+    print(f"focusgs bench model on {device_name(device)}; {scale} presets at {height}x{width}, batch 1, untrained "
+          f"weights, medians of {repeats} runs after {args.warmup} warm-up; render = 18 target views; stages "
+          f"synchronised separately" + (f"; overrides {args.overrides}" if args.overrides else ""))
+    cols = ["row", "precision", "gaussians", *[f"{s}_ms" for s in STAGES], "reconstruction_ms", "render_18_ms",
+            "total_ms", "peak_memory_mb"]
+    if args.train_step:
+        cols += ["train_step_ms", "train_it_per_s", "train_peak_memory_mb"]
+    print_table(rows, cols)
     write_json(args.out, {"benchmark": "model", "device": device_name(device), "scale": scale,
-                          "resolution": [height, width], "environment": environment(), "rows": rows})
+                          "resolution": [height, width], "overrides": args.overrides, "train_batch": args.batch,
+                          "environment": environment(), "rows": rows})
     return 0

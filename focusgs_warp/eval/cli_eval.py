@@ -13,6 +13,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
     parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N samples")
     parser.add_argument("--warmup", type=int, default=2, help="samples left out of the latency medians")
+    parser.add_argument("--precision", default="fp32", help="fp32 or bf16 (bfloat16 autocast of the networks)")
     parser.add_argument("--vgg-weights", default=None, help="local VGG16 weights for LPIPS")
     parser.add_argument("--out", default=None, help="JSON path (default: next to the checkpoint); .md beside it")
 
@@ -33,6 +34,9 @@ def main(args) -> int:
     from focusgs_warp.eval.evaluate import evaluate
     from focusgs_warp.train.run import default_device, model_from_checkpoint, open_dataset
 
+    from focusgs_warp.precision import check_precision, configure
+
+    configure(check_precision(args.precision, name="--precision"))
     device = torch.device(args.device) if args.device else default_device()
     model, cfg, _ = model_from_checkpoint(args.checkpoint, device=device)
     data = dataclasses.replace(cfg.data, root=args.data) if args.data else cfg.data
@@ -42,7 +46,7 @@ def main(args) -> int:
     if lpips_fn is not None:
         lpips_fn = lpips_fn.to(device)
     result = evaluate(model, (dataset[i] for i in range(n)), device=device, warmup=args.warmup,
-                      lpips_fn=lpips_fn, lpips_note=note)
+                      lpips_fn=lpips_fn, lpips_note=note, precision=args.precision)
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.checkpoint)), "eval.json")
     write_json(out, {"checkpoint": os.path.abspath(args.checkpoint), "row": cfg.row, **result.to_dict()})
     table = result.markdown(title=f"{cfg.row} ({os.path.basename(args.checkpoint)})")

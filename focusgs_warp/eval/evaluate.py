@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from focusgs_warp.eval import metrics
+from focusgs_warp.precision import autocast
 from focusgs_warp.train.objective import render
 
 
@@ -81,16 +82,17 @@ def _scores(pred, target, lpips_fn) -> dict[str, float | None]:
 
 
 @torch.no_grad()
-def evaluate_sample(model, sample, *, lpips_fn=None, score_mask: bool = True) -> dict:
+def evaluate_sample(model, sample, *, lpips_fn=None, score_mask: bool = True, precision: str = "fp32") -> dict:
     """Metrics, counts and timings of one sample (on the model's device).
 
     ``score_mask=False`` skips the query-mask diagnostics (an extra G_base render at the input views), e.g.
-    in latency / memory benchmarks.
+    in latency / memory benchmarks. ``precision`` ("fp32" | "bf16") of the networks (focusgs_warp.precision).
     """
     device = sample.inputs.images.device
     _sync(device)
     t0 = time.perf_counter()
-    recon = model(sample)
+    with autocast(device, precision):
+        recon = model(sample)
     _sync(device)
     t1 = time.perf_counter()
     out = render(recon.gaussians, sample.targets)
@@ -136,14 +138,15 @@ def _mean_mask(rows) -> dict[str, float | None] | None:
     return {k: statistics.fmean(m[k] for m in scored) for k in scored[0]} if scored else None
 
 
-def evaluate(model, samples, *, device, warmup: int = 2, lpips_fn=None, lpips_note: str = "") -> EvalResult:
+def evaluate(model, samples, *, device, warmup: int = 2, lpips_fn=None, lpips_note: str = "",
+             precision: str = "fp32") -> EvalResult:
     """Evaluate ``model`` on an iterable of Samples; the first ``warmup`` are also timed out of the latency."""
     from focusgs_warp.bench.common import device_name
 
     model.eval()
     rows = []
     for sample in samples:
-        rows.append(evaluate_sample(model, sample.to(device), lpips_fn=lpips_fn))
+        rows.append(evaluate_sample(model, sample.to(device), lpips_fn=lpips_fn, precision=precision))
     if not rows:
         raise ValueError("samples: expected at least one sample to evaluate")
     timed = rows[warmup:] if len(rows) > warmup else rows

@@ -154,7 +154,9 @@ class LpipsMetric(torch.nn.Module):
         except (ImportError, FileNotFoundError) as err:
             self.reason = str(err)
             if required:
-                raise RuntimeError(f"LPIPS required but unavailable: {self.reason}") from err
+                raise RuntimeError(f"LPIPS required but unavailable: {self.reason} (give loss.vgg_weights=PATH or "
+                                   f"$FOCUSGS_VGG16_WEIGHTS; to train without LPIPS say so: loss.lambda_lpips=0 "
+                                   f"loss.lambda_comp_lpips=0)") from err
             if self.reason not in _WARNED:
                 _WARNED.add(self.reason)
                 warnings.warn(f"LPIPS unavailable, reported as such and left out of losses: {self.reason}")

@@ -81,6 +81,10 @@ class BackboneConfig:
     """Use FrozenBatchNorm2d (fixed statistics and affine, like mmdet ``requires_grad=False, norm_eval``).
     Meant for pretrained weights: from scratch, frozen default BN is the identity, so the light preset
     uses trainable BatchNorm instead."""
+    allow_random_init: bool = True
+    """Whether a trunk without ``weights_path`` may start from random weights. The paper preset sets False:
+    FocusGS/Omni-Scene use DINO ResNet-50 weights, and training the paper setting from scratch would be a
+    different model, so a missing file is then an error instead of a silent change."""
     strict_weights: bool = True
     """Raise when the checkpoint lacks any trunk weight; False loads what matches and warns."""
     normalize_input: bool = True
@@ -93,14 +97,15 @@ class BackboneConfig:
             raise ValueError(f"fpn_channels: expected a positive int, got {self.fpn_channels!r}")
         if self.weights_path is not None and not isinstance(self.weights_path, (str, os.PathLike)):
             raise TypeError(f"weights_path: expected a path string or None, got {type(self.weights_path).__name__}")
-        for name in ("frozen_bn", "strict_weights", "normalize_input"):
+        for name in ("frozen_bn", "allow_random_init", "strict_weights", "normalize_input"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
 
     @staticmethod
     def paper(weights_path: str | None = None) -> "BackboneConfig":
-        """ResNet-50 + FPN-128, frozen BN (Omni-Scene / FocusGS setting)."""
-        return BackboneConfig(name="resnet50", fpn_channels=128, weights_path=weights_path, frozen_bn=True)
+        """ResNet-50 + FPN-128, frozen BN, DINO weights required (Omni-Scene / FocusGS setting)."""
+        return BackboneConfig(name="resnet50", fpn_channels=128, weights_path=weights_path, frozen_bn=True,
+                              allow_random_init=False)
 
     @staticmethod
     def tiny() -> "BackboneConfig":
@@ -234,24 +239,49 @@ def load_dino_resnet50(
     return trunk, report
 
 
+def check_initialisation(config: BackboneConfig) -> None:
+    """Refuse the two silent ways a backbone can differ from what its config means (module docstring)."""
+    if config.weights_path is not None:
+        return
+    if not config.allow_random_init:
+        raise ValueError(
+            "weights_path: this backbone needs pretrained weights (the paper preset: DINO ResNet-50 from a local "
+            "file) and none were given; set model.backbone.weights_path=PATH, or model.backbone.allow_random_init="
+            "true and model.backbone.frozen_bn=false to train from random weights on purpose")
+    if config.frozen_bn:
+        raise ValueError(
+            "frozen_bn: frozen BatchNorm on random weights is the identity (mean 0, var 1, weight 1, bias 0); set "
+            "model.backbone.frozen_bn=false (trainable BatchNorm) or give model.backbone.weights_path")
+
+
 class Backbone(nn.Module):
     """ResNet + FPN: images [V, H, W, 3] in [0, 1] -> FPN levels, stride 4 first.
 
     ``forward`` returns a list of 4 tensors ``[V, fpn_channels, ceil(H/s), ceil(W/s)]`` for s = 4, 8, 16, 32.
     """
 
-    def __init__(self, config: BackboneConfig) -> None:
+    def __init__(self, config: BackboneConfig, *, restore: bool = False) -> None:
+        """``restore=True``: the weights will come from a model checkpoint, so ``weights_path`` is not read and
+        the initialisation checks are skipped."""
         super().__init__()
         if not isinstance(config, BackboneConfig):
             raise TypeError(f"config: expected a BackboneConfig, got {type(config).__name__}")
         self.config = config
+        if not restore:
+            check_initialisation(config)
         self.trunk = build_resnet_trunk(config.name, frozen_bn=config.frozen_bn)
         self.weights_report: WeightsReport | None = None
-        if config.weights_path is not None:
+        if config.weights_path is not None and not restore:
             self.weights_report = load_resnet_weights(self.trunk, config.weights_path, strict=config.strict_weights)
+
         self.fpn = FeaturePyramidNetwork(list(RESNETS[config.name][1]), config.fpn_channels)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def initialisation(self) -> str:
+        """What the trunk started from: ``"random"`` or ``"weights:<path>"`` (recorded in checkpoints)."""
+        return "random" if self.config.weights_path is None else f"weights:{os.fspath(self.config.weights_path)}"
 
     @property
     def out_channels(self) -> int:

@@ -14,9 +14,11 @@ features, trained with BCE towards the oracle error mask of the base render); w/
 
 from __future__ import annotations
 
+import contextlib
 import zlib
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Literal
 
 import torch
 from torch import nn
@@ -46,7 +48,12 @@ class AmbiguityConfig:
     """Ambiguity localization and query sampling (paper Sec. "Geometric Ambiguity Localization")."""
 
     tau_g: float = 3.0
-    """Gradient threshold on the central-difference depth gradient [m per pixel step] (paper: 3)."""
+    """Gradient threshold on the central-difference depth gradient [m per pixel step] (paper: 3, at 224x400)."""
+    tau_g_reference_width: int | None = 400
+    """Image width at which ``tau_g`` holds; at width W the threshold is ``tau_g * reference / W``, so a slope
+    (whose gradient per pixel step grows as pixels get coarser) stays below it at every resolution. None uses
+    ``tau_g`` as it is at every width. (Jumps smaller than the scaled threshold are then missed at low
+    resolution: at 56x100 only jumps of >= 12 m count; that is the price of not marking ground slopes.)"""
     kernel_size: int = 3
     """Side of the square dilation window, odd (paper: 3)."""
     depth_range: tuple[float, float] = (0.0, 100.0)
@@ -55,6 +62,14 @@ class AmbiguityConfig:
     """Segment half-length relative to depth: Delta = kappa_rel d + kappa_abs (paper gives none)."""
     kappa_abs: float = 0.5
     """Absolute part of the segment half-length [m]."""
+    lift_clipped: bool = True
+    """Lift the depth clipped to ``depth_range`` and leave out pixels at or beyond the clip (sky, holes), so
+    no query lands past the far clip. False lifts the raw depth of every masked pixel (sky at 200 m gets 41 m
+    segments)."""
+    query_weighting: Literal["pixel", "length"] = "pixel"
+    """How queries are spread over the lifted segments: "pixel" = the same expected number per masked pixel
+    (the budget follows the 2D manifold), "length" = uniform over the union of segments (the paper's
+    U(O_3d); far pixels get ~d/10 times more). See focusgs_warp.ops.sampling."""
     oracle_top_fraction: float = 0.1
     """Oracle mask: this fraction of highest-error pixels per view."""
     volume_range: tuple[float, float, float, float, float, float] = (-50.0, -50.0, -3.0, 50.0, 50.0, 12.0)
@@ -62,8 +77,19 @@ class AmbiguityConfig:
     learned_mask_weight: float = 0.1
     """``learned`` source: weight of the head's BCE loss towards the oracle error mask."""
 
+    def threshold(self, width: int) -> float:
+        """The gradient threshold [m per pixel step] at image width ``width``."""
+        if self.tau_g_reference_width is None:
+            return self.tau_g
+        return self.tau_g * self.tau_g_reference_width / width
+
     def __post_init__(self) -> None:
         check_finite_float("tau_g", self.tau_g, minimum=0.0)
+        if self.tau_g_reference_width is not None and (isinstance(self.tau_g_reference_width, bool) or not isinstance(
+                self.tau_g_reference_width, int) or self.tau_g_reference_width < 1):
+            raise ValueError(f"tau_g_reference_width: expected a positive int or None, got {self.tau_g_reference_width!r}")
+        if self.query_weighting not in ("pixel", "length"):
+            raise ValueError(f"query_weighting: expected 'pixel' or 'length', got {self.query_weighting!r}")
         check_finite_float("kappa_rel", self.kappa_rel, minimum=0.0)
         check_finite_float("kappa_abs", self.kappa_abs, minimum=0.0)
         check_finite_float("oracle_top_fraction", self.oracle_top_fraction, minimum=0.0, strict=True)
@@ -168,13 +194,18 @@ class Reconstruction:
                 "total": self.base.count + n(self.completion) + n(self.volume)}
 
 
+def _no_stage(name: str):
+    return contextlib.nullcontext()
+
+
 class FocusGS(nn.Module):
     """FocusGS and the comparison rows (see the module docstring)."""
 
-    def __init__(self, config: FocusGSConfig | None = None) -> None:
+    def __init__(self, config: FocusGSConfig | None = None, *, restore: bool = False) -> None:
+        """``restore=True`` when a checkpoint's state dict will be loaded next (the backbone reads no weights file)."""
         super().__init__()
         self.config = config = config or FocusGSConfig()
-        self.backbone = Backbone(config.backbone)
+        self.backbone = Backbone(config.backbone, restore=restore)
         self.pixel = PixelBranch(config.pixel)
         self.completion = TargetedCompletion(config.completion) if config.completion is not None else None
         self.volume = VolumeBranch(config.volume) if config.volume is not None else None
@@ -183,34 +214,42 @@ class FocusGS(nn.Module):
             w = config.pixel.unet_channels[0]
             self.mask_head = nn.Sequential(nn.Conv2d(w, 16, 3, padding=1), nn.GELU(), nn.Conv2d(16, 1, 1))
 
-    def forward(self, sample: Sample, *, generator: torch.Generator | None = None) -> Reconstruction:
+    def forward(self, sample: Sample, *, generator: torch.Generator | None = None, stage=None) -> Reconstruction:
         """Reconstruct one sample from its input views.
 
         ``generator`` (a CPU torch.Generator) makes query sampling reproducible; by default it is
         seeded from the sample key in eval mode and torch's global RNG is used in training.
+        ``stage``: an optional ``stage(name) -> context manager`` wrapped around each part ("backbone",
+        "pixel", "queries", "completion", "volume"), e.g. the per-stage timer of ``focusgs bench model``.
         """
+        stage = stage or _no_stage
         views = sample.inputs
         H, W = views.height, views.width
-        levels = self.backbone(views.images)
-        pix = self.pixel(levels[0], Ks=views.Ks, viewmats=views.viewmats, height=H, width=W,
-                         pseudo_depth=sample.pseudo_depth, pseudo_conf=sample.pseudo_conf)
-        recon = Reconstruction(base=pix.gaussians, depth=pix.depth)
-        if self.mask_head is not None:
-            recon.mask_logits = self.mask_head(pix.features)[:, 0]
+        with stage("backbone"):
+            levels = self.backbone(views.images)
+        with stage("pixel"):
+            pix = self.pixel(levels[0], Ks=views.Ks, viewmats=views.viewmats, height=H, width=W,
+                             pseudo_depth=sample.pseudo_depth, pseudo_conf=sample.pseudo_conf)
+            recon = Reconstruction(base=pix.gaussians, depth=pix.depth)
+            if self.mask_head is not None:
+                recon.mask_logits = self.mask_head(pix.features)[:, 0]
         if self.completion is not None:
             if generator is None and not self.training:
                 generator = torch.Generator().manual_seed(zlib.crc32(sample.key.encode()))
-            anchors = self._anchors(recon, sample, generator)
-            n_levels = self.config.completion.attention.num_levels
-            out = self.completion(anchors, levels[:n_levels], views.Ks, views.viewmats, image_size=(H, W))
+            with stage("queries"):
+                anchors = self._anchors(recon, sample, generator)
+            with stage("completion"):
+                n_levels = self.config.completion.attention.num_levels
+                out = self.completion(anchors, levels[:n_levels], views.Ks, views.viewmats, image_size=(H, W))
             recon.completion = out.gaussians
             recon.anchors = anchors
         if self.volume is not None:
-            n_levels = self.config.volume.num_levels
-            fuse = self.config.volume.pixel_feature_channels is not None
-            feats = pix.features.permute(0, 2, 3, 1).reshape(-1, pix.features.shape[1]) if fuse else None
-            vol = self.volume(levels[:n_levels], views.Ks, views.viewmats, image_size=(H, W),
-                              pixel_means=pix.gaussians.means if fuse else None, pixel_features=feats)
+            with stage("volume"):
+                n_levels = self.config.volume.num_levels
+                fuse = self.config.volume.pixel_feature_channels is not None
+                feats = pix.features.permute(0, 2, 3, 1).reshape(-1, pix.features.shape[1]) if fuse else None
+                vol = self.volume(levels[:n_levels], views.Ks, views.viewmats, image_size=(H, W),
+                                  pixel_means=pix.gaussians.means if fuse else None, pixel_features=feats)
             recon.volume = vol.gaussians
         return recon
 

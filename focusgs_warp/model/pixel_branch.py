@@ -14,7 +14,7 @@ Activations: opacity sigmoid; scale ``exp(x) * scale_base`` (scale_base 0.01 m, 
 pre-exp value); quaternion (w, x, y, z) L2-normalised; rgb sigmoid; offset raw, in metres.
 
 Depth d (the per-pixel depth handed to ambiguity localization):
-- ``use_depth_init`` (paper row (b), Omni-Scene): d = pseudo-depth, exactly as Omni-Scene does; with
+- ``use_depth_init`` (paper row (b), Omni-Scene): d = pseudo-depth (holes filled, ``fill_depth_holes``); with
   ``depth_residual`` the head adds a bounded multiplicative correction
   ``d = pseudo * exp(depth_residual_max * tanh(x))`` (positive, within +-22 % for the default 0.2).
 - without it (row (a)): ``d = depth_near + depth_scale * softplus(x)``: positive, beyond ``depth_near``,
@@ -32,7 +32,11 @@ from torch.utils.checkpoint import checkpoint
 
 from focusgs_warp.checks import check_tensor
 from focusgs_warp.geometry import pixel_rays, plucker_rays
+from focusgs_warp.model.depth_fill import fill_depth_holes
 from focusgs_warp.model.gaussians import Gaussians
+
+ATTN_SCOPES = ("joint", "view")
+"""Attention scopes of a U-Net level (``PixelBranchConfig.attn_scopes``)."""
 
 HEAD_CHANNELS = {"offset": 3, "opacity": 1, "scale": 3, "rotation": 4, "rgb": 3}
 """Per-pixel head outputs in channel order (a depth channel follows when depth is predicted)."""
@@ -65,6 +69,10 @@ class PixelBranchConfig:
     """With depth init, predict a bounded multiplicative correction of the pseudo-depth (off = Omni-Scene)."""
     depth_residual_max: float = 0.2
     """Largest |log(d / pseudo_depth)| of that correction."""
+    fill_depth_holes: bool = True
+    """With depth init, fill pseudo-depth holes (value 0, no measurement) from their neighbourhood before the
+    depth places Gaussians and feeds the ambiguity mask (focusgs_warp.model.depth_fill); the confidence
+    channel stays 0 there. False uses the holes as they are (their Gaussians sit on the camera centre)."""
     depth_input_scale: float = 20.0
     """Pseudo-depth is divided by this before concatenation (Omni-Scene: 20 m)."""
     depth_near: float = 0.5
@@ -78,6 +86,10 @@ class PixelBranchConfig:
     attn_sr_ratios: tuple[int, ...] = (8, 8, 4, 2)
     """Per level: PVT key/value spatial-reduction ratio of the cross-view attention (1 = none, 0 = no
     attention at that level). The mid block uses the last level's ratio. Omni-Scene: (8, 8, 4, 2)."""
+    attn_scopes: tuple[str, ...] | None = None
+    """Per level: which keys a query attends to, "joint" (the tokens of all V views, one sequence) or "view"
+    (its own view's tokens only: Omni-Scene as released, whose processor splits the concatenated sequence
+    back per view; V times less work). None = "joint" at every level. The mid block uses the last level's."""
     num_heads: int = 8
     """Attention heads (each attended level's width must be divisible by it)."""
     norm_groups: int = 32
@@ -86,6 +98,15 @@ class PixelBranchConfig:
     """Recompute U-Net levels in backward (saves memory at 224 x 400 on GPU; training mode only)."""
 
     def __post_init__(self) -> None:
+        if isinstance(self.attn_scopes, list):
+            object.__setattr__(self, "attn_scopes", tuple(self.attn_scopes))
+        if self.attn_scopes is not None:
+            if not isinstance(self.attn_scopes, tuple) or len(self.attn_scopes) != len(self.unet_channels):
+                raise ValueError(f"attn_scopes: expected None or {len(self.unet_channels)} entries (one per "
+                                 f"unet_channels level), got {self.attn_scopes!r}")
+            bad = [x for x in self.attn_scopes if x not in ATTN_SCOPES]
+            if bad:
+                raise ValueError(f"attn_scopes: expected entries in {ATTN_SCOPES}, got {bad[0]!r}")
         for name in ("unet_channels", "attn_sr_ratios"):
             value = getattr(self, name)
             if isinstance(value, list):
@@ -96,7 +117,7 @@ class PixelBranchConfig:
             _positive_int(name, getattr(self, name))
         for name in ("depth_residual_max", "depth_input_scale", "depth_near", "depth_scale", "scale_base"):
             _positive_float(name, getattr(self, name))
-        for name in ("use_depth_init", "depth_residual", "grad_checkpointing"):
+        for name in ("use_depth_init", "depth_residual", "fill_depth_holes", "grad_checkpointing"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
         if not self.unet_channels:
@@ -117,6 +138,10 @@ class PixelBranchConfig:
                 raise ValueError(f"num_heads: {self.num_heads} does not divide attended width {w}")
         if self.depth_residual and not self.use_depth_init:
             raise ValueError("depth_residual: needs use_depth_init=True (the residual corrects the pseudo-depth)")
+
+    def scope(self, level: int) -> str:
+        """The attention scope of U-Net level ``level`` (-1 = the mid block, which uses the last level's)."""
+        return "joint" if self.attn_scopes is None else self.attn_scopes[level]
 
     @property
     def predicts_depth(self) -> bool:
@@ -155,16 +180,19 @@ class ResBlock(nn.Module):
 
 
 class CrossViewAttention(nn.Module):
-    """Transformer block over the tokens of all V views jointly, [V, C, h, w] -> [V, C, h, w].
+    """Transformer block over the tokens of the V views, [V, C, h, w] -> [V, C, h, w].
 
     Queries are every pixel of every view; keys/values are the same tokens after a stride-``sr`` conv
-    (PVT spatial reduction; inputs zero-padded to a multiple of ``sr``), so the attention matrix is
-    (V h w) x (V h w / sr^2). Pre-norm: x + Attn(LN x), then x + FFN(LN x) with a 4x GELU MLP.
+    (PVT spatial reduction; inputs zero-padded to a multiple of ``sr``). ``scope="joint"``: one sequence of
+    all views, attention matrix (V h w) x (V h w / sr^2); ``scope="view"``: V sequences, each view's queries
+    against its own keys, V x (h w) x (h w / sr^2). Pre-norm: x + Attn(LN x), then x + FFN(LN x) (4x GELU MLP).
     """
 
-    def __init__(self, channels: int, heads: int, sr: int) -> None:
+    def __init__(self, channels: int, heads: int, sr: int, scope: str = "joint") -> None:
         super().__init__()
-        self.heads, self.sr = heads, sr
+        if scope not in ATTN_SCOPES:
+            raise ValueError(f"scope: expected one of {ATTN_SCOPES}, got {scope!r}")
+        self.heads, self.sr, self.scope = heads, sr, scope
         self.norm1 = nn.LayerNorm(channels)
         self.q = nn.Linear(channels, channels)
         self.kv = nn.Linear(channels, 2 * channels)
@@ -179,25 +207,26 @@ class CrossViewAttention(nn.Module):
         img = y.reshape(v, h, w, -1).permute(0, 3, 1, 2)
         img = F.pad(img, (0, (-w) % self.sr, 0, (-h) % self.sr))
         img = self.sr_conv(img)
-        return self.sr_norm(img.flatten(2).transpose(1, 2).reshape(1, -1, img.shape[1]))
+        return self.sr_norm(img.flatten(2).transpose(1, 2).reshape(y.shape[0], -1, img.shape[1]))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         v, c, h, w = x.shape
-        t = x.permute(0, 2, 3, 1).reshape(1, v * h * w, c)  # one sequence: the V views concatenated
+        seqs = 1 if self.scope == "joint" else v  # joint: one sequence of the V views concatenated
+        t = x.permute(0, 2, 3, 1).reshape(seqs, -1, c)
         y = self.norm1(t)
         kv_src = self._reduce(y, v, h, w) if self.sr > 1 else y
         k, val = self.kv(kv_src).chunk(2, dim=-1)
-        split = lambda z: z.reshape(1, -1, self.heads, c // self.heads).transpose(1, 2)  # noqa: E731
+        split = lambda z: z.reshape(seqs, -1, self.heads, c // self.heads).transpose(1, 2)  # noqa: E731
         out = F.scaled_dot_product_attention(split(self.q(y)), split(k), split(val))
-        t = t + self.proj(out.transpose(1, 2).reshape(1, -1, c))
+        t = t + self.proj(out.transpose(1, 2).reshape(seqs, -1, c))
         t = t + self.ffn(self.norm2(t))
         return t.reshape(v, h, w, c).permute(0, 3, 1, 2)
 
 
-def _level(c_in: int, c_out: int, sr: int, heads: int, groups: int) -> nn.Sequential:
+def _level(c_in: int, c_out: int, sr: int, heads: int, groups: int, scope: str) -> nn.Sequential:
     block = [ResBlock(c_in, c_out, groups)]
     if sr > 0:
-        block.append(CrossViewAttention(c_out, heads, sr))
+        block.append(CrossViewAttention(c_out, heads, sr, scope))
     return nn.Sequential(*block)
 
 
@@ -214,18 +243,18 @@ class MultiViewUNet(nn.Module):
         self.downsample = nn.ModuleList()
         prev = widths[0]
         for i, w in enumerate(widths):
-            self.down.append(_level(prev, w, srs[i], heads, groups))
+            self.down.append(_level(prev, w, srs[i], heads, groups, config.scope(i)))
             if i < len(widths) - 1:
                 self.downsample.append(nn.Conv2d(w, w, 3, stride=2, padding=1))
             prev = w
         mid = [ResBlock(prev, prev, groups)]
         if srs[-1] > 0:
-            mid.append(CrossViewAttention(prev, heads, srs[-1]))
+            mid.append(CrossViewAttention(prev, heads, srs[-1], config.scope(-1)))
         mid.append(ResBlock(prev, prev, groups))
         self.mid = nn.Sequential(*mid)
         self.up = nn.ModuleList()
         for i in reversed(range(len(widths))):
-            self.up.append(_level(prev + widths[i], widths[i], srs[i], heads, groups))
+            self.up.append(_level(prev + widths[i], widths[i], srs[i], heads, groups, config.scope(i)))
             prev = widths[i]
 
     def _run(self, module: nn.Module, x: torch.Tensor) -> torch.Tensor:
@@ -359,6 +388,8 @@ class PixelBranch(nn.Module):
             camera_ids: camera embedding row per view, [V] int; None means 0..V-1.
         """
         self._check_inputs(features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids)
+        if self.config.use_depth_init and self.config.fill_depth_holes:
+            pseudo_depth = fill_depth_holes(pseudo_depth)
         x, origins, dirs = self._embed(features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids)
         feats = self.unet(x)
         raw = self.head(feats).permute(0, 2, 3, 1)  # [V, H, W, 14 (+1)]

@@ -32,6 +32,14 @@ def scaled_queries(n_queries: int, height: int, width: int) -> int:
 
 
 def _base(scale: str, n_queries: int | None) -> FocusGSConfig:
+    cfg = _trunk(scale, n_queries)
+    # Every depth-init row predicts a bounded residual on the pseudo depth, so the base's own depth (not the
+    # raw pseudo depth) places G_base and feeds the ambiguity mask, as the paper computes O_d on the
+    # predicted depth.
+    return dataclasses.replace(cfg, pixel=dataclasses.replace(cfg.pixel, depth_residual=True))
+
+
+def _trunk(scale: str, n_queries: int | None) -> FocusGSConfig:
     if scale == "paper":
         return FocusGSConfig(backbone=BackboneConfig.paper(), pixel=PixelBranchConfig.paper(),
                              completion=CompletionConfig(n_queries=n_queries or 60_000))
@@ -78,7 +86,7 @@ def preset(row: str, *, scale: str = "paper", n_queries: int | None = None, n_bl
         comp = dataclasses.replace(comp, n_blocks=n_blocks)
     replace = dataclasses.replace
     if row == "pixel_baseline":
-        return replace(cfg, pixel=replace(cfg.pixel, use_depth_init=False), completion=None)
+        return replace(cfg, pixel=replace(cfg.pixel, use_depth_init=False, depth_residual=False), completion=None)
     if row == "depth_init":
         return replace(cfg, completion=None)
     if row == "omni_like":

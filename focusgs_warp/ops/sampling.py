@@ -1,8 +1,11 @@
 """Uncertainty-aware query sampling (paper "Uncertainty-Aware Query Sampling").
 
-Exactly ``n_queries`` points ``p ~ U(O_3d)``: the union of segments is treated as a disjoint union (overlaps
-are not merged), so a segment is chosen with probability ``length / total length`` and the point is uniform
-on it. Implementation: a float64 CDF of the world lengths (``torch.cumsum``, O(S)), then one Warp thread per
+Exactly ``n_queries`` points on the union of segments, treated as a disjoint union (overlaps are not merged).
+``weighting`` says how a segment is chosen; the point is then uniform on it:
+
+- ``"length"`` (the paper's ``p ~ U(O_3d)``): probability ``length / total length``. Segment length grows with
+  depth (``Delta = kappa_rel d + kappa_abs``), so far pixels get proportionally more queries.
+- ``"pixel"``: every segment (= every lifted pixel) equally likely, so the budget follows the 2D mask. Implementation: a float64 CDF of the world lengths (``torch.cumsum``, O(S)), then one Warp thread per
 query doing a binary search (O(N_q log S)); the work per query and the output size do not depend on the mask.
 
 Reproducibility: the ``2 * n_queries`` uniforms (float64) are always drawn on the CPU from ``generator`` (a CPU
@@ -27,6 +30,10 @@ import torch
 from focusgs_warp.checks import check_positive_int
 from focusgs_warp.ops.lifting import RaySegments
 from focusgs_warp.runtime import init, stream_scope
+
+
+WEIGHTINGS = ("length", "pixel")
+"""How :func:`sample_queries` chooses a segment (module docstring)."""
 
 
 @dataclass(frozen=True)
@@ -88,6 +95,7 @@ def sample_queries(
     *,
     generator: torch.Generator | None = None,
     fallback: RaySegments | Callable[[], RaySegments] | None = None,
+    weighting: str = "length",
 ) -> QuerySamples:
     """Draw exactly ``n_queries`` points uniformly over the union of ``segments`` (module docstring).
 
@@ -96,15 +104,22 @@ def sample_queries(
         n_queries: N_q >= 1.
         generator: CPU ``torch.Generator`` (or None for torch's default CPU generator).
         fallback: sampled instead when ``segments`` is empty (RaySegments or a callable returning one).
+        weighting: ``"length"`` (uniform over the union, the paper) or ``"pixel"`` (uniform over segments).
 
     Returns:
         :class:`QuerySamples` on the segments' device.
     """
     check_positive_int("n_queries", n_queries, minimum=1)
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"weighting: expected one of {WEIGHTINGS}, got {weighting!r}")
     u_segment, u_position = draw_uniforms(n_queries, generator)
     source, used_fallback = _resolve(segments, fallback)
     device = source.p0.device
     lengths = source.lengths()
+    if weighting == "pixel":
+        if not bool(torch.isfinite(lengths).all()):
+            raise ValueError("segments: every length must be finite")
+        lengths = torch.ones_like(lengths)
     cdf = torch.cumsum(lengths, 0)
     if not bool(torch.isfinite(cdf[-1])) or float(cdf[-1]) <= 0.0:
         raise ValueError(f"segments: total length must be finite and > 0, got {float(cdf[-1])}")

@@ -71,9 +71,12 @@ def lift_segments_reference(depth, mask, Ks, viewmats, *, kappa_rel=0.1, kappa_a
 
 
 def sample_queries_reference(p0: torch.Tensor, p1: torch.Tensor, u_segment: torch.Tensor,
-                             u_position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Inverse-CDF sampling with given uniforms: ``(positions [Q, 3] float64, segment_index [Q])``."""
+                             u_position: torch.Tensor, *, weighting: str = "length") -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse-CDF sampling with given uniforms: ``(positions [Q, 3] float64, segment_index [Q])``;
+    ``weighting="pixel"`` gives every segment the same weight."""
     lengths = torch.linalg.vector_norm((p1 - p0).double(), dim=-1)
+    if weighting == "pixel":
+        lengths = torch.ones_like(lengths)
     cdf = torch.cumsum(lengths, 0)
     idx = torch.searchsorted(cdf, u_segment.double() * cdf[-1], right=True).clamp_max(len(cdf) - 1)
     t = u_position.double()[:, None]

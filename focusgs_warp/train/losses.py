@@ -19,6 +19,16 @@ images and depths rendered from G_comp alone and the 2D ambiguity mask O_d (pixe
 An empty mask gives 0 for every masked term (a defined value, not an error: a sample may have no
 ambiguity). When LPIPS is unavailable (lpips package or local VGG weights missing) the LPIPS terms are
 left out of the dictionary after one warning, unless ``lpips_required`` makes that an error.
+Options beyond the paper's text (measured choices, see the README):
+
+- ``comp_views``: where G_comp's own terms are taken. ``"inputs"`` (the paper, literally: O_d lives on the
+  input views) or ``"targets"``: the RGB terms at every target view (novel ones included), each with its
+  own mask from its rendered depth (focusgs_warp.train.objective), the depth term at the input views.
+- ``comp_depth``: ``"confidence"`` weights |depth error| by the pseudo-depth confidence (Omni-Scene), which
+  is lowest exactly inside the ambiguity mask; ``"robust"`` is unweighted over pixels with a valid pseudo
+  depth and uses ``c log(1 + |e| / c)`` (``c = comp_depth_scale`` m), so the wrong, blurred pseudo depth
+  at edges pulls less than a plain L1 but no pixel is silently down-weighted to nothing.
+
 Weights: lambda_lpips = lambda_comp_lpips = 0.05 and lambda_comp_depth = 0.01 follow Omni-Scene's fused /
 volume-branch weights (protocol 1.5); lambda_comp = 1.0 (the paper gives no value).
 """
@@ -35,6 +45,8 @@ from focusgs_warp.checks import check_tensor
 from focusgs_warp.eval.metrics import LpipsMetric
 
 MASKED_LPIPS_MODES = ("masked_image", "spatial")
+COMP_VIEWS = ("inputs", "targets")
+COMP_DEPTH_MODES = ("confidence", "robust")
 
 
 @dataclass(frozen=True)
@@ -51,6 +63,15 @@ class LossConfig:
     """lambda_c2: weight of the masked depth L1 [per metre] inside L_comp (Omni-Scene: 0.01)."""
     masked_lpips: str = "masked_image"
     """How the masked LPIPS is formed: "masked_image" or "spatial" (see the module docstring)."""
+    comp_views: str = "inputs"
+    """Views of G_comp's own terms: "inputs" (the paper) or "targets" (module docstring)."""
+    comp_depth: str = "robust"
+    """Masked depth term: "robust" (default) or "confidence" (weighted, Omni-Scene; module docstring). Measured on
+    4 bins at 224x400 (docs/results/query_budget.md): inside the mask the pseudo depth's median relative error is
+    0.080 vs 0.061 outside, only 1.3x worse, yet its confidence is 0.47 vs 0.72 and 17 % of mask pixels fall
+    below 0.1, so confidence weighting all but drops the term exactly where completion acts."""
+    comp_depth_scale: float = 1.0
+    """``c`` of the robust depth term [m]: errors below it count as L1, far above it logarithmically."""
     lpips_required: bool = False
     """Raise when LPIPS is unavailable instead of dropping its terms with a warning."""
     vgg_weights: str | None = None
@@ -61,6 +82,13 @@ class LossConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < float("inf"):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+        if self.comp_views not in COMP_VIEWS:
+            raise ValueError(f"comp_views: expected one of {COMP_VIEWS}, got {self.comp_views!r}")
+        if self.comp_depth not in COMP_DEPTH_MODES:
+            raise ValueError(f"comp_depth: expected one of {COMP_DEPTH_MODES}, got {self.comp_depth!r}")
+        if (isinstance(self.comp_depth_scale, bool) or not isinstance(self.comp_depth_scale, (int, float))
+                or not 0 < self.comp_depth_scale < float("inf")):
+            raise ValueError(f"comp_depth_scale: expected a finite number > 0, got {self.comp_depth_scale!r}")
         if self.masked_lpips not in MASKED_LPIPS_MODES:
             raise ValueError(f"masked_lpips: expected one of {MASKED_LPIPS_MODES}, got {self.masked_lpips!r}")
         if not isinstance(self.lpips_required, bool):
@@ -96,17 +124,21 @@ def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> t
 
 
 def masked_depth_l1(
-    depth: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *, weights: torch.Tensor | None = None
+    depth: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *, weights: torch.Tensor | None = None,
+    robust_scale: float | None = None,
 ) -> torch.Tensor:
     """Mean (weighted) |depth - target| [m] over pixels with mask 1; all inputs [V, H, W].
 
     With ``weights`` (e.g. confidence in [0, 1]) the sum of weighted errors is divided by the number of
-    masked pixels, so low confidence lowers the term rather than renormalising it.
+    masked pixels, so low confidence lowers the term rather than renormalising it. With ``robust_scale``
+    ``c`` each error ``e`` counts as ``c log(1 + |e| / c)`` [m] instead of ``|e|``.
     """
     check_tensor("depth", depth, ("V", "H", "W"))
     check_tensor("target_depth", target, tuple(depth.shape))
     m = _mask_weights(mask, depth.shape, depth.dtype)
     err = (depth - target).abs()
+    if robust_scale is not None:
+        err = robust_scale * torch.log1p(err / robust_scale)
     if weights is not None:
         check_tensor("depth_weights", weights, tuple(depth.shape))
         err = err * weights
@@ -153,6 +185,7 @@ class FocusGSLoss(nn.Module):
         comp_target_depth: torch.Tensor | None = None,
         ambiguity_mask: torch.Tensor | None = None,
         depth_weights: torch.Tensor | None = None,
+        depth_mask: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Named loss terms (unweighted) and ``"total"`` (weighted sum).
 
@@ -162,7 +195,9 @@ class FocusGSLoss(nn.Module):
                 alone at the views where ``ambiguity_mask`` [V', H, W] is defined; omit all comp inputs
                 for rows without completion (a), (b).
             comp_target_rgb, comp_target_depth: their targets (same shapes); depth in metres.
-            depth_weights: optional per-pixel weights of the depth term [V', H, W].
+            depth_weights: per-pixel weights of the depth term (used with ``comp_depth="confidence"``).
+            depth_mask: mask of the depth term when its views differ from the RGB terms' (``comp_views=
+                "targets"``: depth at the inputs, RGB at the targets); None uses ``ambiguity_mask``.
 
         Keys: ``full_l1``, ``full_lpips``, and with completion ``comp_l1``, ``comp_lpips``, ``comp_depth``,
         ``comp`` (= L_comp), then ``total``. LPIPS keys are absent when LPIPS is off or unavailable.
@@ -180,12 +215,12 @@ class FocusGSLoss(nn.Module):
             if missing:
                 raise ValueError(f"{missing[0]}: required with the other completion inputs, got None")
             comp = self._comp_terms(terms, comp_rgb, comp_target_rgb, comp_depth, comp_target_depth,
-                                    ambiguity_mask, depth_weights)
+                                    ambiguity_mask, depth_weights, depth_mask)
             total = total + cfg.lambda_comp * comp
         terms["total"] = total
         return terms
 
-    def _comp_terms(self, terms, rgb, target_rgb, depth, target_depth, mask, depth_weights) -> torch.Tensor:
+    def _comp_terms(self, terms, rgb, target_rgb, depth, target_depth, mask, depth_weights, depth_mask) -> torch.Tensor:
         cfg = self.config
         check_tensor("ambiguity_mask", mask, (rgb.shape[0], rgb.shape[1], rgb.shape[2]))
         terms["comp_l1"] = masked_l1(rgb, target_rgb, mask)
@@ -193,8 +228,15 @@ class FocusGSLoss(nn.Module):
         if self.lpips is not None and cfg.lambda_comp_lpips > 0:
             terms["comp_lpips"] = masked_lpips(self.lpips, rgb, target_rgb, mask, mode=cfg.masked_lpips)
             comp = comp + cfg.lambda_comp_lpips * terms["comp_lpips"]
-        check_tensor("comp_depth", depth, tuple(mask.shape))
-        terms["comp_depth"] = masked_depth_l1(depth, target_depth, mask, weights=depth_weights)
+        depth_mask = mask if depth_mask is None else depth_mask
+        check_tensor("comp_depth", depth, tuple(depth_mask.shape))
+        if cfg.comp_depth == "robust":
+            valid = target_depth > 0
+            as_bool = depth_mask if depth_mask.dtype == torch.bool else depth_mask == 1
+            terms["comp_depth"] = masked_depth_l1(depth, target_depth, as_bool & valid,
+                                                  robust_scale=cfg.comp_depth_scale)
+        else:
+            terms["comp_depth"] = masked_depth_l1(depth, target_depth, depth_mask, weights=depth_weights)
         comp = comp + cfg.lambda_comp_depth * terms["comp_depth"]
         terms["comp"] = comp
         return comp

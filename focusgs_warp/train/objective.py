@@ -5,6 +5,9 @@
 - The extra Gaussians alone (G_comp, or the Omni-like volume Gaussians) are rendered at the *input*
   views, where the 2D mask is defined, for the masked terms: masked L1, masked LPIPS and masked depth
   against the pseudo metric depth, weighted by its confidence (GT depth is never used for training).
+- With ``loss.comp_views="targets"`` the extra Gaussians are rendered at every target view too (one launch
+  for targets + inputs): the RGB terms use the targets, each with its own mask from the detached G_final
+  render (:func:`target_masks`), the depth term stays at the inputs (the only views with pseudo depth).
 - The mask is the one the queries were lifted from (the ambiguity manifold for FocusGS, the variant's
   mask for the mask rows, the manifold for random-volume queries); for the Omni-like row it is
   Omni-Scene's: input pixels whose pseudo-depth point lies inside the volume range.
@@ -18,7 +21,9 @@ from dataclasses import dataclass
 import torch
 
 from focusgs_warp.data.sample import Sample, Views
+from focusgs_warp.geometry import pixel_rays
 from focusgs_warp.model.gaussians import Gaussians
+from focusgs_warp.model.queries import liftable, manifold_mask
 from focusgs_warp.ops import rasterize
 
 
@@ -39,16 +44,45 @@ def render(gaussians: Gaussians, views: Views, *, background=None) -> Render:
     return Render(rgb=out.rgb, depth=out.depth, alpha=out.alpha)
 
 
-def volume_range_mask(sample: Sample, volume_range) -> torch.Tensor:
-    """Input pixels whose pseudo-depth point lies inside ``volume_range`` (Omni-Scene's volume-loss mask)."""
-    from focusgs_warp.geometry import pixel_rays
-
-    v = sample.inputs
-    origins, dirs = pixel_rays(v.Ks, v.viewmats, v.height, v.width)
-    pts = origins + sample.pseudo_depth[..., None] * dirs
+def points_in_range(views: Views, depth: torch.Tensor, volume_range) -> torch.Tensor:
+    """Pixels [V, H, W] of ``views`` whose point at camera-z ``depth`` [V, H, W] lies inside ``volume_range``."""
+    origins, dirs = pixel_rays(views.Ks, views.viewmats, views.height, views.width)
+    pts = origins + depth[..., None] * dirs
     lo = torch.tensor(volume_range[:3], dtype=pts.dtype, device=pts.device)
     hi = torch.tensor(volume_range[3:], dtype=pts.dtype, device=pts.device)
-    return ((pts >= lo) & (pts <= hi)).all(-1) & (sample.pseudo_depth > 0)
+    return ((pts >= lo) & (pts <= hi)).all(-1) & (depth > 0)
+
+
+def volume_range_mask(sample: Sample, volume_range) -> torch.Tensor:
+    """Input pixels whose pseudo-depth point lies inside ``volume_range`` (Omni-Scene's volume-loss mask)."""
+    return points_in_range(sample.inputs, sample.pseudo_depth, volume_range)
+
+
+UNCOVERED_ALPHA = 0.5
+"""A target pixel that G_final covers with less alpha than this is a hole: ambiguous by definition."""
+
+
+def target_masks(config, full: Render, targets: Views, *, volume: bool) -> torch.Tensor:
+    """Per-target masks [V_t, H, W] of the extra Gaussians' RGB terms (``comp_views="targets"``), no gradient.
+
+    From the detached G_final render at each target: its expected depth's ambiguity manifold with the
+    query rule (``ambiguity`` options: scaled tau_g, clip, pixels beyond the clip left out), plus the
+    pixels it leaves uncovered (alpha < ``UNCOVERED_ALPHA``: disocclusions). For the Omni-like row
+    (``volume``) it is Omni-Scene's rule on the rendered depth: points inside the volume range.
+    """
+    with torch.no_grad():
+        alpha = full.alpha.detach().float()
+        depth = full.depth.detach().float() / alpha.clamp_min(1e-6)
+        if volume:
+            return points_in_range(targets, depth, config.volume.pc_range)
+        _, valid = liftable(depth, config.ambiguity)
+        return (manifold_mask(depth, config.ambiguity) & valid) | (alpha < UNCOVERED_ALPHA)
+
+
+def concat_views(a: Views, b: Views) -> Views:
+    """The views of ``a`` then those of ``b`` (same image size)."""
+    return Views(images=torch.cat([a.images, b.images]), Ks=torch.cat([a.Ks, b.Ks]),
+                 viewmats=torch.cat([a.viewmats, b.viewmats]))
 
 
 class Objective:
@@ -68,23 +102,31 @@ class Objective:
 
     def terms(self, model, recon, sample: Sample) -> dict[str, torch.Tensor]:
         full = render(recon.gaussians, sample.targets)
-        kwargs = {}
-        if recon.extra is not None:
-            if sample.pseudo_depth is None:
-                raise ValueError("sample.pseudo_depth: the masked depth term needs pseudo depth of the input views")
-            extra = render(recon.extra, sample.inputs)
-            mask = recon.mask
-            if mask is None:
-                cfg = getattr(model, "module", model).config
-                mask = volume_range_mask(sample, (cfg.volume.pc_range if recon.volume is not None
-                                                  else cfg.ambiguity.volume_range))
-            conf = sample.pseudo_conf
-            kwargs = dict(comp_rgb=extra.rgb, comp_target_rgb=sample.inputs.images, comp_depth=extra.depth,
-                          comp_target_depth=sample.pseudo_depth, ambiguity_mask=mask, depth_weights=conf)
+        kwargs = self._comp_inputs(model, recon, sample, full) if recon.extra is not None else {}
         terms = self.loss(full.rgb, sample.targets.images, **kwargs)
         if recon.mask_logits is not None:
             terms = self._learned_mask_term(model, recon, sample, terms)
         return terms
+
+    def _comp_inputs(self, model, recon, sample: Sample, full: Render) -> dict:
+        """Keyword inputs of the loss's G_comp (or volume) terms; see the module docstring."""
+        if sample.pseudo_depth is None:
+            raise ValueError("sample.pseudo_depth: the masked depth term needs pseudo depth of the input views")
+        cfg = getattr(model, "module", model).config
+        mask = recon.mask
+        if mask is None:
+            mask = volume_range_mask(sample, (cfg.volume.pc_range if recon.volume is not None
+                                              else cfg.ambiguity.volume_range))
+        depth_in = dict(comp_target_depth=sample.pseudo_depth, depth_weights=sample.pseudo_conf)
+        if self.loss.config.comp_views == "inputs":
+            extra = render(recon.extra, sample.inputs)
+            return dict(comp_rgb=extra.rgb, comp_target_rgb=sample.inputs.images, comp_depth=extra.depth,
+                        ambiguity_mask=mask, **depth_in)
+        n_t = sample.targets.count
+        extra = render(recon.extra, concat_views(sample.targets, sample.inputs))
+        masks = target_masks(cfg, full, sample.targets, volume=recon.volume is not None)
+        return dict(comp_rgb=extra.rgb[:n_t], comp_target_rgb=sample.targets.images, comp_depth=extra.depth[n_t:],
+                    ambiguity_mask=masks, depth_mask=mask, **depth_in)
 
     def _learned_mask_term(self, model, recon, sample: Sample, terms: dict) -> dict:
         """BCE of the learned mask head towards the oracle error mask of G_base at the input views."""

@@ -79,7 +79,7 @@ def model_from_checkpoint(path: str, *, device="cpu") -> tuple[FocusGS, RunConfi
     if not ckpt.get("config"):
         raise ValueError(f"{path}: checkpoint has no run config (was it written by `focusgs train`?)")
     cfg = run_config_from_dict(ckpt["config"])
-    model = FocusGS(cfg.model)
+    model = FocusGS(cfg.model, restore=True)
     model.load_state_dict(ckpt["model"])
     return model.to(device).eval(), cfg, ckpt
 
@@ -118,6 +118,8 @@ def run_preset(row: str, scale: str) -> RunConfig:
     from focusgs_warp.model.presets import scaled_queries
 
     model = preset(row, scale=scale, n_queries=scaled_queries(60_000, h, w))
-    return RunConfig(model=model, loss=LossConfig(),
+    # The paper's objective has LPIPS; at paper scale missing VGG weights are an error, not a dropped term.
+    loss = LossConfig(lpips_required=scale == "paper")
+    return RunConfig(model=model, loss=loss,
                      trainer=TrainerConfig(out_dir=f"runs/{scale}/{row}", **trainer),
                      data=DataConfig(root=root, resolution=(h, w)), row=row)

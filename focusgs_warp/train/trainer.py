@@ -42,6 +42,8 @@ import torch
 import torch.nn as nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
+from focusgs_warp.precision import autocast, check_precision
+from focusgs_warp.precision import configure as configure_precision
 from focusgs_warp.train import distributed as du
 from focusgs_warp.train.checkpoint import (capture_rng_state, checkpoint_path, latest_checkpoint, load_checkpoint,
                                            save_checkpoint)
@@ -81,6 +83,9 @@ class TrainerConfig:
     """Max global L2 norm of the gradients (0 disables clipping; the norm is still logged)."""
     amp: bool = False
     """float16 autocast + GradScaler. CUDA only: asking for it on CPU is a ValueError, not a silent no-op."""
+    precision: str = "fp32"
+    """"fp32" or "bf16" (bfloat16 autocast of the networks, TF32 matmuls, no loss scaling; Gaussians, Warp ops
+    and losses stay float32: focusgs_warp.precision). Excludes ``amp``."""
     log_every: int = 10
     """Steps between scalar logs (means over the window, averaged over ranks)."""
     preview_every: int = 500
@@ -125,6 +130,9 @@ class TrainerConfig:
         for name in ("amp", "find_unused_parameters", "progress_bar", "tensorboard"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
+        check_precision(self.precision)
+        if self.amp and self.precision != "fp32":
+            raise ValueError(f"precision: {self.precision!r} excludes amp=True (float16); choose one")
         if not isinstance(self.out_dir, str) or not self.out_dir:
             raise ValueError(f"out_dir: expected a non-empty path string, got {self.out_dir!r}")
 
@@ -235,6 +243,7 @@ class Trainer:
         self.device = self.info.device
         if cfg.amp and self.device.type != "cuda":
             raise ValueError(f"amp: mixed precision needs a CUDA device, got {self.device} (set amp=False)")
+        configure_precision(cfg.precision)
         self.model = model.to(self.device)
         groups = param_groups(self.model, lr=cfg.lr, weight_decay=cfg.weight_decay,
                               backbone_prefixes=cfg.backbone_prefixes, backbone_lr_mult=cfg.backbone_lr_mult)
@@ -354,10 +363,15 @@ class Trainer:
     def _stop_requested(self, stop: _StopSignals) -> bool:
         return du.all_reduce_any(stop.requested) if self.info.distributed else stop.requested
 
+    def _autocast(self):
+        if self.cfg.amp:
+            return torch.autocast(device_type=self.device.type, dtype=torch.float16)
+        return autocast(self.device, self.cfg.precision)
+
     def _train_step(self, model: nn.Module, batch) -> dict[str, float]:
         cfg = self.cfg
         self.optimizer.zero_grad(set_to_none=True)
-        with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=cfg.amp):
+        with self._autocast():
             out = self.loss_fn(model, batch)
         loss, scalars = _check_loss_output(out)
         loss_value = float(loss.detach())
@@ -401,7 +415,7 @@ class Trainer:
         with torch.random.fork_rng(devices=devices), torch.no_grad():
             self.model.eval()
             try:
-                with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.cfg.amp):
+                with self._autocast():
                     images = self.preview_fn(self.model, batch)
             finally:
                 self.model.train()

@@ -33,15 +33,30 @@ def test_light_backbone_shapes(device):
     assert model.strides == (4, 8, 16, 32) and model.out_channels == 64
 
 
-def test_paper_backbone_resnet50_fpn128():
-    """The paper preset is ResNet-50 with frozen BN and a 128-channel FPN."""
-    model = Backbone(BackboneConfig.paper())
+def test_paper_backbone_resnet50_fpn128(tmp_path):
+    """The paper preset is ResNet-50 with frozen BN and a 128-channel FPN (weights from a file the test writes)."""
+    path = tmp_path / "resnet50.pth"
+    torch.save(torchvision.models.resnet50(weights=None).state_dict(), path)
+    model = Backbone(BackboneConfig.paper(str(path)))
+    assert model.initialisation == f"weights:{path}"
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
     assert any(isinstance(m, FrozenBatchNorm2d) for m in model.modules())
     assert model.trunk.layer4[-1].conv3.out_channels == 2048
     with torch.no_grad():
         levels = model(torch.rand(1, 32, 64, 3))
     assert tuple(levels[0].shape) == (1, 128, 8, 16)
+
+
+def test_paper_backbone_without_weights_is_refused():
+    """The paper preset never trains from random weights by accident; random + frozen BN is refused too."""
+    with pytest.raises(ValueError, match="weights_path"):
+        Backbone(BackboneConfig.paper())
+    with pytest.raises(ValueError, match="frozen_bn"):
+        Backbone(BackboneConfig(name="resnet18", fpn_channels=32, frozen_bn=True))
+    explicit = BackboneConfig(name="resnet50", fpn_channels=128, frozen_bn=False, allow_random_init=True)
+    model = Backbone(explicit)
+    assert model.initialisation == "random"
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
 
 
 def test_gradients_reach_all_backbone_parameters():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -243,3 +244,41 @@ def test_autocast_keeps_gaussians_full_precision():
     assert {t.dtype for t in (g.means, g.quats, g.scales, g.opacities, g.colors, out.depth)} == {torch.float32}
     base = lambda o: o.gaussians.means.reshape(V, H, W, 3) - o.offsets  # noqa: E731
     torch.testing.assert_close(base(out), base(ref), atol=1e-5, rtol=1e-6)
+
+
+def test_per_view_attention_is_joint_attention_on_each_view_alone():
+    """scope="view" equals the joint block run on each view by itself (same weights); views do not interact,
+    while under "joint" a change in view 1 reaches view 0."""
+    from focusgs_warp.model.pixel_branch import CrossViewAttention
+
+    torch.manual_seed(0)
+    joint = CrossViewAttention(16, 2, 2, "joint").eval()
+    view = CrossViewAttention(16, 2, 2, "view").eval()
+    view.load_state_dict(joint.state_dict())
+    x = torch.randn(3, 16, 6, 10)
+    with torch.no_grad():
+        out = view(x)
+        ref = torch.cat([joint(x[i:i + 1]) for i in range(3)])
+        torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+        x2 = x.clone()
+        x2[1] = torch.randn(16, 6, 10)
+        assert torch.equal(view(x2)[0], out[0])
+        assert not torch.allclose(joint(x2)[0], joint(x)[0])
+
+
+def test_attn_scopes_config_is_validated_and_used_per_level():
+    """attn_scopes has one entry per level from ("joint", "view"); the U-Net's blocks follow it."""
+    from focusgs_warp.model.pixel_branch import CrossViewAttention, MultiViewUNet
+
+    cfg = PixelBranchConfig.light()
+    with pytest.raises(ValueError, match="attn_scopes"):
+        dataclasses.replace(cfg, attn_scopes=("view",))
+    with pytest.raises(ValueError, match="attn_scopes"):
+        dataclasses.replace(cfg, attn_scopes=("view", "all", "joint"))
+    scoped = dataclasses.replace(cfg, attn_scopes=["joint", "view", "joint"])
+    assert scoped.attn_scopes == ("joint", "view", "joint")
+    unet = MultiViewUNet(8, scoped)
+    blocks = [m for m in unet.down.modules() if isinstance(m, CrossViewAttention)]
+    assert [b.scope for b in blocks] == ["view", "joint"]  # level 0 has no attention in the light config
+    mid = [m for m in unet.mid.modules() if isinstance(m, CrossViewAttention)]
+    assert [b.scope for b in mid] == ["joint"]

@@ -77,6 +77,31 @@ def test_choice_frequencies_follow_length(device):
     assert ((counts - uniform) ** 2 / uniform).sum() > CHI2_999[4]
 
 
+def test_pixel_weighting_is_uniform_over_segments(device):
+    """weighting="pixel": counts follow equal weights (chi-square), not lengths; same as the reference."""
+    lengths = np.array([1.0, 2.0, 3.0, 4.0, 10.0])
+    p0 = np.zeros((5, 3))
+    p1 = np.stack([lengths * 0.6, np.zeros(5), lengths * 0.8], 1)
+    seg = make_segments(p0, p1, device)
+    n = 40000
+    out = sample_queries(seg, n, generator=torch.Generator().manual_seed(5), weighting="pixel")
+    counts = np.bincount(out.segment_index.cpu().numpy(), minlength=5)
+    uniform = np.full(5, n / 5)
+    assert ((counts - uniform) ** 2 / uniform).sum() < CHI2_999[4]
+    by_length = n * lengths / lengths.sum()
+    assert ((counts - by_length) ** 2 / by_length).sum() > CHI2_999[4]
+    u_seg, u_pos = draw_uniforms(n, torch.Generator().manual_seed(5))
+    positions, idx = sample_queries_reference(seg.p0.cpu(), seg.p1.cpu(), u_seg, u_pos, weighting="pixel")
+    assert torch.equal(out.segment_index.cpu(), idx)
+    torch.testing.assert_close(out.positions.cpu().double(), positions, rtol=1e-5, atol=1e-4)
+
+
+def test_bad_weighting_names_the_argument():
+    seg, _ = lifted("cpu")
+    with pytest.raises(ValueError, match="weighting"):
+        sample_queries(seg, 10, weighting="area")
+
+
 def test_reproducible_from_seed(device):
     """One seed gives identical queries, another seed different ones, and the CPU computation from that seed."""
     seg, _ = lifted(device)

@@ -85,3 +85,84 @@ def test_objective_runs_under_autocast_with_full_precision_gaussians():
         loss.backward()
         grads = [p.grad for p in model.parameters() if p.grad is not None]
         assert grads and all(torch.isfinite(g).all() for g in grads), row
+
+
+def _with_novel_view(sample):
+    """The tiny sample with one extra target (a novel view between two cameras) after the 6 inputs."""
+    from focusgs_warp.data.sample import Views
+    from focusgs_warp.geometry import look_at_viewmat
+
+    t = sample.targets
+    vm = look_at_viewmat((0.5, 0.0, 1.5), (-4.0, 9.0, 1.5))[None]
+    g = torch.Generator().manual_seed(7)
+    targets = Views(images=torch.cat([t.images, torch.rand(1, t.height, t.width, 3, generator=g)]),
+                    Ks=torch.cat([t.Ks, t.Ks[:1]]), viewmats=torch.cat([t.viewmats, vm]))
+    return dataclasses.replace(sample, targets=targets, novel=[False] * 6 + [True])
+
+
+def test_comp_loss_sees_novel_views_with_comp_views_targets():
+    """comp_views="targets": G_comp's RGB terms depend on a novel view's image and send it gradient;
+    comp_views="inputs" (the paper) never looks at it. The depth term stays at the inputs."""
+    torch.manual_seed(0)
+    model = FocusGS(tiny_config("focusgs")).train()
+    sample = _with_novel_view(tiny_sample())
+    for views in ("inputs", "targets"):
+        obj = Objective(FocusGSLoss(dataclasses.replace(NO_LPIPS, comp_views=views)))
+        image = sample.targets.images.clone().requires_grad_(True)
+        s = dataclasses.replace(sample, targets=dataclasses.replace(sample.targets, images=image))
+        torch.manual_seed(1)
+        terms = obj.terms(model, model(s, generator=torch.Generator().manual_seed(0)), s)
+        (grad,) = torch.autograd.grad(terms["comp_l1"], image, allow_unused=True)
+        novel = 0.0 if grad is None else float(grad[6].abs().sum())
+        assert (novel > 0) == (views == "targets"), views
+        assert torch.isfinite(terms["comp_depth"])
+
+
+def test_target_masks_follow_the_rendered_depth_and_holes():
+    """Per-target masks: the manifold of the rendered expected depth plus the uncovered pixels."""
+    from focusgs_warp.model.queries import manifold_mask
+    from focusgs_warp.train.objective import Render, target_masks
+
+    cfg = tiny_config("focusgs")
+    depth = tiny_sample().pseudo_depth
+    alpha = torch.ones_like(depth)
+    alpha[0, :4, :4] = 0.1
+    full = Render(rgb=torch.zeros(*depth.shape, 3), depth=depth * alpha, alpha=alpha)
+    masks = target_masks(cfg, full, tiny_sample().targets, volume=False)
+    assert bool(masks[0, :4, :4].all())
+    ed = depth.clone()
+    expect = manifold_mask(ed, cfg.ambiguity)
+    assert torch.equal(masks[1:], expect[1:])
+
+
+def test_robust_depth_term_is_unweighted_and_ignores_holes():
+    """comp_depth="robust": c log(1 + |e|/c) averaged over masked pixels with pseudo depth > 0, no confidence."""
+    from focusgs_warp.train.losses import masked_depth_l1
+
+    loss = FocusGSLoss(dataclasses.replace(NO_LPIPS, comp_depth="robust", comp_depth_scale=2.0))
+    rgb = torch.rand(2, 4, 5, 3)
+    depth = torch.full((2, 4, 5), 10.0)
+    target = torch.full((2, 4, 5), 4.0)
+    target[0, 0, 0] = 0.0  # a hole: left out
+    mask = torch.ones(2, 4, 5, dtype=torch.bool)
+    conf = torch.zeros(2, 4, 5)  # would zero a confidence-weighted term
+    terms = loss(rgb, rgb, comp_rgb=rgb, comp_target_rgb=rgb, comp_depth=depth, comp_target_depth=target,
+                 ambiguity_mask=mask, depth_weights=conf)
+    expect = 2.0 * torch.log1p(torch.tensor(6.0 / 2.0))
+    torch.testing.assert_close(terms["comp_depth"], expect)
+    plain = masked_depth_l1(depth, target, mask, weights=conf)
+    assert float(plain) == 0.0
+
+
+def test_paper_scale_refuses_random_backbone_and_requires_lpips():
+    """The paper run preset needs DINO weights (error otherwise) and makes LPIPS required."""
+    import pytest
+
+    from focusgs_warp.train.run import run_preset
+
+    cfg = run_preset("focusgs", "paper")
+    assert cfg.loss.lpips_required and not cfg.model.backbone.allow_random_init
+    with pytest.raises(ValueError, match="weights_path"):
+        FocusGS(cfg.model)
+    with pytest.raises(ValueError, match="comp_views"):
+        LossConfig(comp_views="novel")
