@@ -23,6 +23,7 @@ COMMANDS: dict[str, dict[str, tuple[str, str]]] = {
     "eval": {"": ("focusgs_warp.eval.cli_eval", "PSNR/SSIM/LPIPS/PCC, Gaussian counts and latency of a checkpoint")},
     "render": {"": ("focusgs_warp.eval.cli_render", "render a sample's novel views as PNGs and a GIF")},
     "export": {"": ("focusgs_warp.io.cli_export", "convert Gaussians between INRIA PLY and OpenUSD")},
+    "view": {"": ("focusgs_warp.viewer.cli_view", "a reconstruction in the browser (viser): G_base / G_comp apart, our rasterizer")},
     "scenes": {
         "generate": ("focusgs_warp.data.cli_scenes", "write a procedural driving scene (USD)"),
     },
