@@ -166,6 +166,69 @@ class Browser:
         self.close()
 
 
+def dismiss_notifications(browser: Browser) -> int:
+    """Close the page's pop-up notices (viser's "Software WebGL rendering detected"); returns how many."""
+    return int(browser.evaluate(
+        "(() => { const b = document.querySelectorAll('.mantine-Notification-closeButton, "
+        "[class*=Notification] button'); b.forEach(x => x.click()); return b.length; })()") or 0)
+
+
+def mean_abs_diff(a, b) -> float:
+    """Mean absolute difference of two uint8 images [H, W, 3] (grey levels, 0..255)."""
+    import numpy as np
+
+    return float(np.abs(a.astype(np.int16) - b.astype(np.int16)).mean())
+
+
+def canvas_region(browser: Browser) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) [px] of the page's largest canvas (viser's 3D view), clipped to the viewport."""
+    rect = browser.evaluate(
+        "(() => { let best = null; for (const c of document.querySelectorAll('canvas')) {"
+        " const r = c.getBoundingClientRect(); if (!best || r.width * r.height > best.width * best.height) best = r; }"
+        " return best && [best.left, best.top, best.right, best.bottom]; })()")
+    if not rect:
+        raise RuntimeError("page has no canvas (did the viewer load?)")
+    x0, y0, x1, y1 = (int(round(v)) for v in rect)
+    return max(0, x0), max(0, y0), min(browser.width, x1), min(browser.height, y1)
+
+
+def crop(img, region):
+    """``img`` [H, W, 3] cut to ``region`` (x0, y0, x1, y1), or ``img`` itself when region is None."""
+    if region is None:
+        return img
+    x0, y0, x1, y1 = region
+    return img[y0:y1, x0:x1]
+
+
+def settled_screenshot(browser: Browser, *, differs_from=None, region=None, min_change: float = 1.0,
+                       tolerance: float = 0.2, timeout: float = 120.0,
+                       interval: float = 1.0) -> tuple[bytes, "object"]:
+    """A screenshot once the page stops changing: (PNG bytes, RGB uint8 [H, W, 3]).
+
+    Splats arrive over the websocket and are sorted in a web worker, so the picture changes for a few
+    seconds after a scene update. This waits until two screenshots ``interval`` apart differ by less than
+    ``tolerance`` (mean grey levels) and, with ``differs_from``, the picture differs from that image by
+    more than ``min_change`` (so an update that has not arrived yet is not taken for a settled page).
+    ``region`` (x0, y0, x1, y1) limits both comparisons to part of the page (e.g. the 3D canvas).
+    Raises TimeoutError with the last differences after ``timeout`` seconds.
+    """
+    deadline = time.monotonic() + timeout
+    png = browser.screenshot()
+    img = decode_png(png)
+    step = change = float("nan")
+    while time.monotonic() < deadline:
+        time.sleep(interval)
+        png2 = browser.screenshot()
+        img2 = decode_png(png2)
+        step = mean_abs_diff(crop(img, region), crop(img2, region))
+        change = (mean_abs_diff(crop(img2, region), crop(differs_from, region)) if differs_from is not None
+                  else float("inf"))
+        png, img = png2, img2
+        if step < tolerance and change > min_change:
+            return png, img
+    raise TimeoutError(f"page did not settle in {timeout:.0f} s (last step {step:.2f}, change {change:.2f})")
+
+
 def decode_png(data: bytes):
     """A PNG's pixels as uint8 [H, W, 3] (RGB)."""
     import cv2
@@ -177,4 +240,4 @@ def decode_png(data: bytes):
     return img[..., ::-1].copy()
 
 
-__all__ = ["Browser", "decode_png", "find_chromium"]
+__all__ = ["Browser", "canvas_region", "crop", "decode_png", "dismiss_notifications", "find_chromium", "mean_abs_diff", "settled_screenshot"]

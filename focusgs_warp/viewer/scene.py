@@ -219,7 +219,7 @@ def subsample(n: int, limit: int) -> np.ndarray:
     return np.round(np.linspace(0, n - 1, limit)).astype(np.int64)
 
 
-def scene_layers(scene: ViewerScene, state: ViewState, *, max_segments: int = 4000) -> list[Layer]:
+def scene_layers(scene: ViewerScene, state: ViewState, *, max_segments: int = 1500) -> list[Layer]:
     """The scene nodes to show for ``state``, in drawing order (splats, frusta, segments, queries).
 
     Parts absent from the scene are ignored; segments are thinned to ``max_segments`` for the browser.
@@ -254,7 +254,7 @@ def initial_view(scene: ViewerScene) -> tuple[np.ndarray, np.ndarray]:
         forward = c2w[0, :3, 2].copy()
         forward[2] = 0.0
         forward = forward / max(np.linalg.norm(forward), 1e-9) if np.linalg.norm(forward) > 1e-6 else np.array([0, 1.0, 0])
-        return centre - 14.0 * forward + np.array([0.0, 0.0, 12.0]), centre + 10.0 * forward
+        return centre - 16.0 * forward + np.array([0.0, 0.0, 20.0]), centre + 12.0 * forward
     means = torch.cat([g.means.detach().cpu().double() for g in scene.parts.values()]).numpy()
     if len(means) == 0:
         return np.array([10.0, 10.0, 10.0]), np.zeros(3)

@@ -127,8 +127,8 @@ class ViewerServer:
     # ------------------------------------------------------------------------------------------ GUI
     def _build_gui(self) -> None:
         gui, scene = self.server.gui, self.scene
-        gui.configure_theme(control_layout="collapsible", control_width="medium", show_logo=False,
-                            show_share_button=False)
+        gui.configure_theme(control_width="medium", show_logo=False, show_share_button=False)
+        gui.main_panel.dock_right()
         counts = ", ".join(f"{PART_LABELS[p]} {g.count:,}" for p, g in scene.parts.items())
         gui.add_markdown(f"**{scene.title or 'reconstruction'}**  \n{counts}")
         self._part_boxes = {}
