@@ -1,0 +1,108 @@
+"""The viser server without a browser, and the ``focusgs view`` command line (errors, URL, Ctrl-C)."""
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import pytest
+from synthetic import synthetic_scene
+
+from focusgs_warp import cli
+from focusgs_warp.io import export_gaussians
+from focusgs_warp.viewer.scene import ColorBy, Part
+from focusgs_warp.viewer.server import PortInUseError, ViewerServer
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
+
+
+def visible(server):
+    return {name for name, (_, handle) in server._handles.items() if handle.visible}
+
+
+def test_toggles_show_and_hide_scene_nodes():
+    scene = synthetic_scene()
+    server = ViewerServer(scene, port=0)
+    try:
+        assert visible(server) >= {"/gaussians/base", "/gaussians/completion", "/segments", "/queries"}
+        comp = server._handles["/gaussians/completion"][1]
+        server.set_state(parts=frozenset({Part.BASE}), queries=False)
+        assert "/gaussians/completion" not in visible(server) and "/queries" not in visible(server)
+        assert "/gaussians/base" in visible(server) and not server._part_boxes[Part.COMPLETION].value
+        server.set_state(parts=frozenset(scene.parts))
+        assert server._handles["/gaussians/completion"][1] is comp  # shown again, not re-sent
+        server.set_state(color_by=ColorBy.PART)
+        assert server._handles["/gaussians/completion"][1] is not comp  # new colours: re-sent
+        assert server._color.value == "part"
+        server._part_boxes[Part.BASE].value = False  # as if clicked: the GUI callback updates the state
+        assert Part.BASE not in server.state.parts and "/gaussians/base" not in visible(server)
+    finally:
+        server.stop()
+
+
+def test_a_taken_port_is_one_clear_error():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        with pytest.raises(PortInUseError, match=f"port {port} on 127.0.0.1 is in use"):
+            ViewerServer(synthetic_scene(), port=port)
+
+
+def run_cli(capsys, *argv):
+    rc = cli.main(["view", *map(str, argv)])
+    return rc, capsys.readouterr()
+
+
+def test_cli_errors_are_one_line_and_exit_code_2(tmp_path, capsys):
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.CreateNew(str(tmp_path / "mesh.usda"))
+    UsdGeom.Mesh.Define(stage, "/World/Mesh")
+    stage.Save()
+    (tmp_path / "pts.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty float x\n"
+                                       b"end_header\n")
+    good = export_gaussians(synthetic_scene().parts[Part.BASE], tmp_path / "ok.usdc")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        taken = s.getsockname()[1]
+        cases = [((tmp_path / "mesh.usda",), "mesh.usda: no Gaussian prims"),
+                 ((tmp_path / "pts.ply",), "pts.ply' is not an INRIA 3DGS PLY"),
+                 ((tmp_path / "nope.usdc",), "nope.usdc: no such file"),
+                 ((), "give either PATH"),
+                 ((good, "--checkpoint", tmp_path / "c.pt"), "give either PATH"),
+                 (("--checkpoint", tmp_path / "c.pt"), "--checkpoint: no such file"),
+                 ((good, "--port", taken), f"--port: port {taken} on 127.0.0.1 is in use"),
+                 ((good, "--port", 70000), "--port: expected 0..65535")]
+        for argv, message in cases:
+            rc, out = run_cli(capsys, *argv)
+            lines = out.err.strip().splitlines()
+            assert rc == 2 and len(lines) == 1 and message in lines[0], (argv, out)
+            assert lines[0].startswith("focusgs view: error: ") and out.out == ""
+
+
+def test_cli_serves_the_page_prints_the_url_and_stops_on_ctrl_c(tmp_path):
+    path = export_gaussians({"Base": synthetic_scene().parts[Part.BASE]}, tmp_path / "r.usdc")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "focusgs_warp.cli", "view", path, "--port", "0", "--device", "cpu"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    try:
+        line = proc.stdout.readline()
+        m = re.search(r"serving r\.usdc at (http://127\.0\.0\.1:\d+/) \(Ctrl-C to stop\)", line)
+        assert m, (line, proc.stderr.read() if proc.poll() is not None else "")
+        with urllib.request.urlopen(m.group(1), timeout=30) as r:
+            assert r.status == 200 and b"<html" in r.read().lower()
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert "focusgs view: stopping" in out and "Traceback" not in err
