@@ -229,6 +229,19 @@ def settled_screenshot(browser: Browser, *, differs_from=None, region=None, min_
     raise TimeoutError(f"page did not settle in {timeout:.0f} s (last step {step:.2f}, change {change:.2f})")
 
 
+def open_viewer(browser: Browser, server, *, timeout: float = 60.0) -> tuple[bytes, "object"]:
+    """Load a ViewerServer's page, wait for it to connect, close pop-ups; the first settled screenshot."""
+    browser.goto(server.url)
+    deadline = time.monotonic() + timeout
+    while not server.server.get_clients():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the page at {server.url} did not connect in {timeout:.0f} s")
+        time.sleep(0.2)
+    time.sleep(1.0)  # the notices appear shortly after the page connects
+    dismiss_notifications(browser)
+    return settled_screenshot(browser)  # the whole page: the panel has docked
+
+
 def decode_png(data: bytes):
     """A PNG's pixels as uint8 [H, W, 3] (RGB)."""
     import cv2
@@ -240,4 +253,5 @@ def decode_png(data: bytes):
     return img[..., ::-1].copy()
 
 
-__all__ = ["Browser", "canvas_region", "crop", "decode_png", "dismiss_notifications", "find_chromium", "mean_abs_diff", "settled_screenshot"]
+__all__ = ["Browser", "canvas_region", "crop", "decode_png", "dismiss_notifications", "find_chromium", "mean_abs_diff", "open_viewer",
+           "settled_screenshot"]

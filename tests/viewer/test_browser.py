@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from synthetic import synthetic_scene
 
-from focusgs_warp.viewer.browser import (Browser, canvas_region, crop, dismiss_notifications, find_chromium,
-                                         mean_abs_diff, settled_screenshot)
+from focusgs_warp.viewer.browser import (Browser, canvas_region, crop, find_chromium, mean_abs_diff, open_viewer,
+                                         settled_screenshot)
 from focusgs_warp.viewer.scene import Part
 from focusgs_warp.viewer.server import ViewerServer
 
@@ -71,11 +71,7 @@ def test_page_draws_the_splats_and_toggling_gcomp_changes_it(tmp_path):
     try:
         server.set_state(parts=frozenset(), cameras=False, segments=False, queries=False)
         with Browser(width=1100, height=700, executable=exe) as browser:
-            browser.goto(server.url)
-            wait_until(lambda: server.server.get_clients(), 60, "the page to connect to the viewer")
-            time.sleep(1.0)
-            dismiss_notifications(browser)
-            empty_png, empty = settled_screenshot(browser)  # the whole page, so the panel has docked
+            empty_png, empty = open_viewer(browser, server)
             region = canvas_region(browser)
             server.set_state(parts=everything)
             full_png, full = settled_screenshot(browser, differs_from=empty, region=region, min_change=2.0)
