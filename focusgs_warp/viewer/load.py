@@ -37,9 +37,14 @@ def load_path(path) -> ViewerScene:
         return ViewerScene(parts={Part.OTHER: import_ply(path)}, title=os.path.basename(path))
     if ext not in USD_EXTENSIONS:
         raise ValueError(f"{path}: expected a .usd/.usda/.usdc reconstruction or an INRIA .ply, got {ext or 'no extension'!r}")
+    from pxr import Tf
+
     from focusgs_warp.io import import_gaussians
 
-    prims = import_gaussians(path)
+    try:
+        prims = import_gaussians(path)
+    except Tf.ErrorException as e:  # a multi-line report from USD's C++ side
+        raise ValueError(f"{path}: USD could not open it (not a valid {ext} layer)") from e
     if not prims:
         raise ValueError(f"{path}: no Gaussian prims (UsdVol.ParticleField3DGaussianSplat) in this stage")
     grouped: dict[Part, list[Gaussians]] = {}

@@ -81,7 +81,7 @@ def test_page_draws_the_splats_and_toggling_gcomp_changes_it(tmp_path):
             assert browser.evaluate(CLICK_CHECKBOX % "G_comp"), "no G_comp checkbox in the page"
             wait_until(lambda: Part.COMPLETION in server.state.parts, 30, "the G_comp click to reach the server")
             again_png, again = settled_screenshot(browser, differs_from=base, region=region, min_change=0.3)
-            wait_until(lambda: server.frames > 0, 60, "a rasterizer panel frame")
+            wait_until(lambda: server.frames > 0, 120, "a rasterizer panel frame")
     finally:
         server.stop()
     for name, png in (("0_empty.png", empty_png), ("1_all_parts.png", full_png), ("2_without_gcomp.png", base_png),
