@@ -253,5 +253,5 @@ def decode_png(data: bytes):
     return img[..., ::-1].copy()
 
 
-__all__ = ["Browser", "canvas_region", "crop", "decode_png", "dismiss_notifications", "find_chromium", "mean_abs_diff", "open_viewer",
-           "settled_screenshot"]
+__all__ = ["Browser", "canvas_region", "crop", "decode_png", "dismiss_notifications", "find_chromium", "mean_abs_diff",
+           "open_viewer", "settled_screenshot"]

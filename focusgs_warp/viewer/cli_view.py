@@ -37,7 +37,8 @@ def load_scene(args):
     from focusgs_warp.viewer.load import load_path, scene_from_checkpoint
 
     if (args.path is None) == (args.checkpoint is None):
-        raise ValueError("give either PATH (a .usdc/.usda/.ply reconstruction) or --checkpoint CKPT, not both or neither")
+        raise ValueError("give either PATH (a .usdc/.usda/.ply reconstruction) or --checkpoint CKPT, "
+                         "not both or neither")
     if args.path is not None:
         return load_path(args.path)
     return scene_from_checkpoint(args.checkpoint, data=args.data, split=args.split, index=args.index,

@@ -36,7 +36,8 @@ def load_path(path) -> ViewerScene:
 
         return ViewerScene(parts={Part.OTHER: import_ply(path)}, title=os.path.basename(path))
     if ext not in USD_EXTENSIONS:
-        raise ValueError(f"{path}: expected a .usd/.usda/.usdc reconstruction or an INRIA .ply, got {ext or 'no extension'!r}")
+        raise ValueError(f"{path}: expected a .usd/.usda/.usdc reconstruction or an INRIA .ply, "
+                         f"got {ext or 'no extension'!r}")
     from pxr import Tf
 
     from focusgs_warp.io import import_gaussians

@@ -253,7 +253,8 @@ def initial_view(scene: ViewerScene) -> tuple[np.ndarray, np.ndarray]:
         centre = c2w[:, :3, 3].mean(0)
         forward = c2w[0, :3, 2].copy()
         forward[2] = 0.0
-        forward = forward / max(np.linalg.norm(forward), 1e-9) if np.linalg.norm(forward) > 1e-6 else np.array([0, 1.0, 0])
+        norm = np.linalg.norm(forward)
+        forward = forward / norm if norm > 1e-6 else np.array([0.0, 1.0, 0.0])  # a camera looking straight down
         return centre - 16.0 * forward + np.array([0.0, 0.0, 20.0]), centre + 12.0 * forward
     means = torch.cat([g.means.detach().cpu().double() for g in scene.parts.values()]).numpy()
     if len(means) == 0:

@@ -5,7 +5,7 @@
 turns it into layers with :func:`~focusgs_warp.viewer.scene.scene_layers`, re-sending only nodes whose
 name or variant changed and hiding the rest. Each browser camera move queues one render through
 ``focusgs_warp.ops.rasterize`` on a worker thread (the latest camera wins), shown in the panel with
-its frame time.
+its frame time (one panel image for all connected browsers: the view of the camera that moved last).
 """
 
 from __future__ import annotations
@@ -63,9 +63,13 @@ class ViewerServer:
         self.frames = 0
         self.last_frame_ms: float | None = None
         self._device_gaussians = None
-        self._setup_view()
-        self._build_gui()
-        self.set_state(self.state)
+        try:
+            self._setup_view()
+            self._build_gui()
+            self.set_state(self.state)
+        except BaseException:
+            self._stop_server()
+            raise
         self._worker = threading.Thread(target=self._render_loop, name="focusgs-view-render", daemon=True)
         self._worker.start()
         self.server.on_client_connect(self._on_connect)

@@ -16,8 +16,8 @@ RED = (0.95, 0.05, 0.05)
 
 def rig_cameras(height=32, width=64) -> Cameras:
     """Six surround cameras at 1.5 m, the first looking along +y (forward in the LiDAR frame)."""
-    vms = torch.stack([look_at_viewmat((0.0, 0.0, 1.5), (-math.sin(math.radians(y)) * 10, math.cos(math.radians(y)) * 10, 1.5))
-                       for y in YAWS])
+    targets = [(-math.sin(math.radians(y)) * 10, math.cos(math.radians(y)) * 10, 1.5) for y in YAWS]
+    vms = torch.stack([look_at_viewmat((0.0, 0.0, 1.5), t) for t in targets])
     K = torch.tensor([[0.8 * width, 0.0, width / 2], [0.0, 0.8 * width, height / 2], [0.0, 0.0, 1.0]]).repeat(6, 1, 1)
     return Cameras(Ks=K, viewmats=vms, width=width, height=height, names=[f"CAM_{i}" for i in range(6)])
 

@@ -58,8 +58,9 @@ def test_bad_files_name_the_path(tmp_path):
     stage.Save()
     with pytest.raises(ValueError, match=r"empty\.usda: no Gaussian prims"):
         load_path(tmp_path / "empty.usda")
-    (tmp_path / "mesh.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\n"
-                                        b"property float y\nproperty float z\nend_header\n" + np.zeros(3, "<f4").tobytes())
+    header = (b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+              b"property float z\nend_header\n")
+    (tmp_path / "mesh.ply").write_bytes(header + np.zeros(3, "<f4").tobytes())
     with pytest.raises(ValueError, match=r"mesh\.ply.*not an INRIA 3DGS PLY"):
         load_path(tmp_path / "mesh.ply")
     (tmp_path / "junk.usda").write_text("not usd\n")
