@@ -30,7 +30,11 @@ model:
     - 8
     - 4
     - 2
-    attn_scopes: null
+    attn_scopes:
+    - view
+    - view
+    - joint
+    - joint
     num_heads: 8
     norm_groups: 32
     grad_checkpointing: false

@@ -173,18 +173,25 @@ def bench_train_step(model, samples, precision: str, device, warmup: int, repeat
     if torch.device(device).type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     times = []
-    for i in range(warmup + repeats):
-        synchronize(device)
-        start = time.perf_counter()
-        with autocast(device, precision):
-            loss = sum(objective(model, s)[0] for s in samples) / len(samples)
+    try:
+        for i in range(warmup + repeats):
+            synchronize(device)
+            start = time.perf_counter()
+            with autocast(device, precision):
+                loss = sum(objective(model, s)[0] for s in samples) / len(samples)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            synchronize(device)
+            if i >= warmup:
+                times.append((time.perf_counter() - start) * 1e3)
+    except torch.OutOfMemoryError:  # reported as a result: the configuration does not fit this device
+        loss = None
         opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        synchronize(device)
-        if i >= warmup:
-            times.append((time.perf_counter() - start) * 1e3)
+        model.eval()
+        return dict(train_step_ms=None, train_it_per_s=None, train_peak_memory_mb=_peak_memory_mb(device),
+                    train_note="out of memory")
     model.eval()
     step = statistics.median(times)
     return dict(train_step_ms=step, train_it_per_s=1e3 / step, train_peak_memory_mb=_peak_memory_mb(device))

@@ -229,7 +229,7 @@ class FocusGS(nn.Module):
             levels = self.backbone(views.images)
         with stage("pixel"):
             pix = self.pixel(levels[0], Ks=views.Ks, viewmats=views.viewmats, height=H, width=W,
-                             pseudo_depth=sample.pseudo_depth, pseudo_conf=sample.pseudo_conf)
+                             pseudo_depth=sample.pseudo_depth, pseudo_conf=sample.pseudo_conf, images=views.images)
             recon = Reconstruction(base=pix.gaussians, depth=pix.depth)
             if self.mask_head is not None:
                 recon.mask_logits = self.mask_head(pix.features)[:, 0]

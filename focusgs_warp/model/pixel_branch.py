@@ -94,6 +94,9 @@ class PixelBranchConfig:
     """Attention heads (each attended level's width must be divisible by it)."""
     norm_groups: int = 32
     """GroupNorm groups (every U-Net width must be divisible by it)."""
+    rgb_skip: bool = False
+    """pixelSplat's high-resolution skip: a 7x7 conv of the input RGB added to the embedding before the U-Net,
+    so the per-pixel head sees the image at full resolution, not only through stride-4 features."""
     grad_checkpointing: bool = False
     """Recompute U-Net levels in backward (saves memory at 224 x 400 on GPU; training mode only)."""
 
@@ -117,7 +120,7 @@ class PixelBranchConfig:
             _positive_int(name, getattr(self, name))
         for name in ("depth_residual_max", "depth_input_scale", "depth_near", "depth_scale", "scale_base"):
             _positive_float(name, getattr(self, name))
-        for name in ("use_depth_init", "depth_residual", "fill_depth_holes", "grad_checkpointing"):
+        for name in ("use_depth_init", "depth_residual", "fill_depth_holes", "rgb_skip", "grad_checkpointing"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
         if not self.unet_channels:
@@ -150,8 +153,10 @@ class PixelBranchConfig:
 
     @staticmethod
     def paper(*, use_depth_init: bool = True) -> "PixelBranchConfig":
-        """Omni-Scene widths (128, 256, 512, 512), 8 heads, SR (8, 8, 4, 2), C = 128."""
-        return PixelBranchConfig(use_depth_init=use_depth_init)
+        """Omni-Scene widths (128, 256, 512, 512), 8 heads, SR (8, 8, 4, 2), C = 128; attention per view at the
+        two fine levels (as Omni-Scene's released processor does everywhere) and joint over the views at the
+        two coarse ones, where it is cheap (measured: README, "Speed")."""
+        return PixelBranchConfig(use_depth_init=use_depth_init, attn_scopes=("view", "view", "joint", "joint"))
 
     @staticmethod
     def light(*, in_channels: int = 64, use_depth_init: bool = True) -> "PixelBranchConfig":
@@ -308,6 +313,7 @@ class PixelBranch(nn.Module):
         self.camera_embed = nn.Embedding(config.num_views, c)
         nn.init.normal_(self.camera_embed.weight, std=0.02)
         self.ray_embed = nn.Linear(6, c)
+        self.rgb_conv = nn.Conv2d(3, c, 7, padding=3) if config.rgb_skip else None
         self.unet = MultiViewUNet(c + (2 if config.use_depth_init else 0), config)
         w0 = config.unet_channels[0]
         out = sum(HEAD_CHANNELS.values()) + (1 if config.predicts_depth else 0)
@@ -376,6 +382,7 @@ class PixelBranch(nn.Module):
         pseudo_depth: torch.Tensor | None = None,
         pseudo_conf: torch.Tensor | None = None,
         camera_ids: torch.Tensor | None = None,
+        images: torch.Tensor | None = None,
     ) -> PixelBranchOutput:
         """Predict G_base for one sample.
 
@@ -386,11 +393,18 @@ class PixelBranch(nn.Module):
             pseudo_depth: metric pseudo-depth [m], [V, H, W]; required with ``use_depth_init``, ignored without.
             pseudo_conf: its confidence in [0, 1], [V, H, W]; None means all ones.
             camera_ids: camera embedding row per view, [V] int; None means 0..V-1.
+            images: the input RGB in [0, 1], [V, H, W, 3]; required with ``rgb_skip``.
         """
         self._check_inputs(features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids)
         if self.config.use_depth_init and self.config.fill_depth_holes:
             pseudo_depth = fill_depth_holes(pseudo_depth)
         x, origins, dirs = self._embed(features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids)
+        if self.rgb_conv is not None:
+            if images is None:
+                raise ValueError("images: required when config.rgb_skip is True, got None")
+            check_tensor("images", images, (features.shape[0], height, width, 3))
+            rgb = self.rgb_conv(images.permute(0, 3, 1, 2).to(self.rgb_conv.weight.dtype))
+            x = torch.cat([x[:, :self.config.channels] + rgb.to(x.dtype), x[:, self.config.channels:]], dim=1)
         feats = self.unet(x)
         raw = self.head(feats).permute(0, 2, 3, 1)  # [V, H, W, 14 (+1)]
         with torch.autocast(device_type=raw.device.type, enabled=False):  # Gaussians in full precision

@@ -7,7 +7,9 @@ Rows: ``pixel_baseline`` (a), ``depth_init`` (b), ``random_completion`` (c), ``f
 ``omni_like``. The paper setting is 224x400, ResNet-50 + FPN 128, N_q = 60,000, 4 blocks; the CPU
 setting is 112x200 or smaller, ResNet-18 + FPN 64, a light U-Net, 64-channel completion and
 N_q = 60,000 * (112*200)/(224*400) = 15,000 (the same queries per pixel). The ``tiny`` setting (the
-demo checkpoint, 56x100) uses a 0.3 M-parameter CNN trunk + FPN 32 and N_q = 3,750.
+demo checkpoint, 56x100) uses a 0.3 M-parameter CNN trunk + FPN 32 and N_q = 3,750. The ``gpu`` setting
+(112x200, one H100 call per row) uses ResNet-18 + FPN 64, a (64, 128, 256) U-Net with attention at every
+level and N_q = 15,000.
 """
 
 from __future__ import annotations
@@ -53,6 +55,18 @@ def _trunk(scale: str, n_queries: int | None) -> FocusGSConfig:
             completion=CompletionConfig(n_queries=n_queries or scaled_queries(60_000, 56, 100), embed_dims=c,
                                         n_blocks=4, attention=attention, voxel_size=0.5),
         )
+    if scale == "gpu":
+        # One H100 call trains a row (issue "A trained FocusGS"): 112x200, ResNet-18 + FPN 64 (random init,
+        # trainable BN), a U-Net with attention at every level (per view at full resolution), bf16 in training.
+        c = 64
+        attention = MultiViewDeformableAttentionConfig(embed_dims=c, num_groups=4, num_learnable=2)
+        pixel = PixelBranchConfig(in_channels=c, channels=c, unet_channels=(64, 128, 256), attn_sr_ratios=(4, 4, 2),
+                                  attn_scopes=("view", "joint", "joint"), num_heads=4, norm_groups=16)
+        return FocusGSConfig(
+            backbone=BackboneConfig(name="resnet18", fpn_channels=c, frozen_bn=False), pixel=pixel,
+            completion=CompletionConfig(n_queries=n_queries or scaled_queries(60_000, 112, 200), embed_dims=c,
+                                        n_blocks=4, attention=attention, voxel_size=0.5),
+        )
     if scale == "cpu":
         c = 64
         attention = MultiViewDeformableAttentionConfig(embed_dims=c, num_groups=4, num_learnable=2)
@@ -61,7 +75,7 @@ def _trunk(scale: str, n_queries: int | None) -> FocusGSConfig:
             completion=CompletionConfig(n_queries=n_queries or scaled_queries(60_000, 112, 200), embed_dims=c,
                                         n_blocks=4, attention=attention, voxel_size=0.5),
         )
-    raise ValueError(f"scale: expected 'paper', 'cpu' or 'tiny', got {scale!r}")
+    raise ValueError(f"scale: expected 'paper', 'gpu', 'cpu' or 'tiny', got {scale!r}")
 
 
 def _volume(scale: str) -> VolumeBranchConfig:
@@ -72,8 +86,8 @@ def _volume(scale: str) -> VolumeBranchConfig:
     if scale == "tiny":
         return VolumeBranchConfig(grid=(48, 48, 16), channels=32, num_heads=2, ffn_dims=64, pixel_feature_channels=32,
                                   pos_dims=(12, 12, 8))
-    return VolumeBranchConfig(grid=(96, 96, 16), channels=64, num_heads=4, ffn_dims=128, pixel_feature_channels=32,
-                              pos_dims=(24, 24, 16))
+    return VolumeBranchConfig(grid=(96, 96, 16), channels=64, num_heads=4, ffn_dims=128,
+                              pixel_feature_channels=64 if scale == "gpu" else 32, pos_dims=(24, 24, 16))
 
 
 def preset(row: str, *, scale: str = "paper", n_queries: int | None = None, n_blocks: int | None = None) -> FocusGSConfig:
