@@ -52,8 +52,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. A user error (:mod:`focusgs_warp.errors`) prints one line and returns 2; a bug
+    keeps its traceback."""
+    from focusgs_warp.errors import user_error_message
+
     args = build_parser().parse_args(argv)
-    return int(importlib.import_module(args._module).main(args) or 0)
+    name = " ".join(p for p in (args.command, getattr(args, "subcommand", None)) if p)
+    try:
+        return int(importlib.import_module(args._module).main(args) or 0)
+    except Exception as exc:
+        message = user_error_message(exc)
+        if message is None:
+            raise
+        print(f"focusgs {name}: error: {message}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -14,10 +14,12 @@ import typing
 from collections.abc import Mapping, Sequence
 from typing import Any, TypeVar
 
+from focusgs_warp.errors import UserError
+
 T = TypeVar("T")
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError):
     """A config value or key is invalid; the message starts with the field path."""
 
 
@@ -61,11 +63,20 @@ def load_yaml(cls: type[T], path: str, overrides: Sequence[str] = ()) -> T:
 
     try:
         with open(path) as f:
-            data = yaml.safe_load(f) or {}
+            data = yaml.safe_load(f)
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: expected a YAML file, got a folder") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text (YAML) file ({exc.reason})") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+        raise ConfigError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from exc
+    if data is None:
+        data = {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{path}: expected a mapping of sections (model, loss, trainer, ...) at the top level, "
+                          f"got a {type(data).__name__}")
     return from_dict(cls, apply_overrides(data, overrides))
 
 

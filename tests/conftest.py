@@ -31,3 +31,16 @@ def device(request) -> torch.device:
 def _seed():
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory) -> str:
+    """A synthetic dataset root with one 24x40 sample in ``train`` and in ``test`` (built once per session)."""
+    from focusgs_warp.data.build import build_dataset
+
+    root = str(tmp_path_factory.mktemp("tiny_dataset"))
+    scene = os.path.join(os.path.dirname(__file__), "..", "scenes", "street_0001.usda")
+    for split in ("train", "test"):
+        build_dataset([scene], root, split=split, resolution=(24, 40), samples_per_scene=1, spp=1, progress=False)
+    return root
+

@@ -5,6 +5,7 @@ Imported as ``tiny_model``: pytest puts ``tests/`` (the folder of the root conft
 
 import dataclasses
 import math
+import os
 
 import torch
 
@@ -35,3 +36,11 @@ def tiny_config(row: str, n_queries=200) -> FocusGSConfig:
     if cfg.volume is not None:
         cfg = dataclasses.replace(cfg, volume=VolumeBranchConfig.tiny(pixel_feature_channels=32, channels=16, value_channels=64))
     return cfg
+
+
+def tiny_train_args(data: str, out: str, *extra: str) -> list[str]:
+    """``focusgs train`` arguments of a seconds-long CPU run on :func:`tiny_dataset`."""
+    config = os.path.join(os.path.dirname(__file__), "..", "configs", "tiny", "focusgs.yaml")
+    return ["train", "--config", config, "--device", "cpu", f"data.root={data}", f"trainer.out_dir={out}",
+            "trainer.warmup_steps=1", "trainer.progress_bar=false", "model.completion.n_queries=50",
+            "model.completion.n_blocks=1", "trainer.tensorboard=false", "trainer.preview_every=0", *extra]

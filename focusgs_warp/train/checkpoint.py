@@ -28,11 +28,13 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from focusgs_warp.errors import UserError, writing
+
 FORMAT = "focusgs-train-checkpoint-v1"
 _NAME = re.compile(r"^step_(\d{8,})\.pt$")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError):
     """A checkpoint file is unreadable, truncated, or not a checkpoint of this format."""
 
 
@@ -141,15 +143,30 @@ def prune_checkpoints(folder: str | os.PathLike, *, keep: int) -> list[str]:
     return doomed
 
 
+def remove_temp_files(folder: str | os.PathLike) -> list[str]:
+    """Delete the ``.tmp-*.pt`` files a killed checkpoint write left in ``folder``; returns their paths.
+
+    Call it only while no other process writes checkpoints into ``folder`` (the trainer does so at start).
+    """
+    folder = os.fspath(folder)
+    if not os.path.isdir(folder):
+        return []
+    doomed = [os.path.join(folder, n) for n in sorted(os.listdir(folder)) if n.startswith(".tmp-") and n.endswith(".pt")]
+    for path in doomed:
+        os.remove(path)
+    return doomed
+
+
 def _atomic_torch_save(obj: dict, path: str) -> None:
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
     try:
-        with os.fdopen(fd, "wb") as f:
+        with writing(path), os.fdopen(fd, "wb") as f:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, _umask_mode(0o666))  # mkstemp creates 0600; a checkpoint gets the user's umask
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -165,6 +182,29 @@ def _atomic_torch_save(obj: dict, path: str) -> None:
         pass
     finally:
         os.close(dir_fd)
+
+
+def _umask_mode(mode: int) -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mode & ~mask
+
+
+def latest_intact_checkpoint(folder: str | os.PathLike) -> tuple[str | None, list[tuple[str, str]]]:
+    """The newest checkpoint of ``folder`` that reads completely, and the newer ones skipped, with why.
+
+    Returns ``(path or None, [(skipped path, reason), ...])``. Each candidate is read in full (the
+    zip archive's records are checked by ``torch.load``), newest first.
+    """
+    skipped = []
+    for path in reversed(list_checkpoints(folder)):
+        try:
+            read_checkpoint(path)
+        except CheckpointError as exc:
+            skipped.append((path, str(exc).split(": ", 1)[-1]))
+            continue
+        return path, skipped
+    return None, skipped
 
 
 def save_checkpoint(
@@ -274,6 +314,7 @@ def load_checkpoint(
 
 __all__ = [
     "FORMAT", "CheckpointError", "LoadedCheckpoint", "capture_rng_state", "checkpoint_path", "latest_checkpoint",
-    "list_checkpoints", "load_checkpoint", "prune_checkpoints", "read_checkpoint", "restore_rng_state",
+    "latest_intact_checkpoint", "list_checkpoints", "load_checkpoint", "prune_checkpoints", "read_checkpoint",
+    "remove_temp_files", "restore_rng_state",
     "save_checkpoint", "unwrap_model",
 ]

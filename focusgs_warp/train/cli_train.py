@@ -7,6 +7,7 @@ CPU or CUDA (``--device``, default the best available); multi-GPU / multi-node u
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,11 +46,26 @@ def preview(model, batch) -> dict:
     return images
 
 
+def build_model(cfg):
+    """The run's model, initialised from ``trainer.seed`` (the same weights in every run of a config).
+
+    torch seeds its default generator randomly at import, so the seed is set here, before any
+    parameter is drawn; every rank draws the same initial weights. Returns ``(model, init_seed)``.
+    """
+    import torch
+
+    from focusgs_warp.model.focusgs import FocusGS
+
+    init_seed = cfg.trainer.seed
+    torch.manual_seed(init_seed)
+    return FocusGS(cfg.model), init_seed
+
+
 def main(args) -> int:
     import dataclasses
+    import signal
 
     from focusgs_warp.config import to_dict
-    from focusgs_warp.model.focusgs import FocusGS
     from focusgs_warp.train.distributed import cleanup, setup_distributed
     from focusgs_warp.train.losses import FocusGSLoss
     from focusgs_warp.train.objective import Objective
@@ -62,13 +78,19 @@ def main(args) -> int:
     info = setup_distributed(cfg.trainer.device)
     try:
         dataset = open_dataset(cfg.data, cfg.data.train_split)
-        model = FocusGS(cfg.model)
+        model, init_seed = build_model(cfg)
         objective = Objective(FocusGSLoss(cfg.loss).to(info.device))
         trainer = Trainer(model, dataset, make_loss_fn(objective), cfg.trainer, collate_fn=list, preview_fn=preview,
-                          config_dict=to_dict(cfg), dist_info=info)
+                          config_dict=to_dict(cfg), extra={"init_seed": init_seed}, dist_info=info)
         result = trainer.fit(resume=args.resume)
+        if result.interrupted:
+            name = signal.Signals(result.stop_signal).name
+            if info.rank == 0:
+                print(f"interrupted by {name} at step {result.step} of {cfg.trainer.max_steps}: saved "
+                      f"{result.checkpoint}; continue with --resume", file=sys.stderr)
+            return 128 + int(result.stop_signal)  # 143 (SIGTERM) / 130 (SIGINT): `train && eval` stops here
         if info.rank == 0:
-            print(f"finished at step {result.step} (interrupted={result.interrupted}); checkpoint: {result.checkpoint}")
+            print(f"finished at step {result.step}; checkpoint: {result.checkpoint}")
     finally:
         cleanup()
     return 0

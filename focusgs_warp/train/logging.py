@@ -3,7 +3,9 @@
 TensorBoard is optional: when ``torch.utils.tensorboard`` cannot be imported (package ``tensorboard``
 missing) one warning is logged and only the progress bar and ``metrics.jsonl`` are written.
 ``metrics.jsonl`` gets one line ``{"step": s, "time": unix_s, "<tag>": value, ...}`` per logging step
-(appended and flushed; a resumed run appends after the old lines, so a step may appear twice).
+(appended and flushed). On start the file is trimmed to the lines of steps <= the run's first step
+(:func:`trim_metrics`): a resumed run continues the log of its checkpoint's step without repeating the
+steps logged after that checkpoint, and a half-written last line of a killed run is dropped.
 """
 
 from __future__ import annotations
@@ -60,6 +62,33 @@ def check_preview_image(name: str, image) -> tuple[torch.Tensor, str]:
     return (image.float() if image.dtype.is_floating_point else image), fmt
 
 
+def trim_metrics(path: str, step: int) -> int:
+    """Keep only the lines of ``path`` (JSON lines) with ``"step" <= step``; returns how many were dropped.
+
+    Unparseable lines (a write cut by a kill) are dropped too. The file is rewritten atomically; a
+    missing file is left missing.
+    """
+    if not os.path.isfile(path):
+        return 0
+    with open(path, encoding="utf-8") as f:
+        lines = f.readlines()
+    keep = []
+    for line in lines:
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= step and line.endswith("\n"):
+            keep.append(line)
+    if len(keep) == len(lines):
+        return 0
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.writelines(keep)
+    os.replace(tmp, path)
+    return len(lines) - len(keep)
+
+
 class TrainLogger:
     """Progress bar + TensorBoard + ``metrics.jsonl`` for rank 0; every method is a no-op when disabled.
 
@@ -80,7 +109,11 @@ class TrainLogger:
         if not enabled:
             return
         os.makedirs(out_dir, exist_ok=True)
-        self._jsonl = open(os.path.join(out_dir, "metrics.jsonl"), "a", encoding="utf-8")
+        metrics = os.path.join(out_dir, "metrics.jsonl")
+        dropped = trim_metrics(metrics, initial)
+        if dropped:
+            log.info("%s: dropped %d line(s) logged after step %d (the run resumes there)", metrics, dropped, initial)
+        self._jsonl = open(metrics, "a", encoding="utf-8")
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
@@ -141,4 +174,4 @@ class TrainLogger:
             self._jsonl = None
 
 
-__all__ = ["TrainLogger", "check_preview_image", "normalize_image"]
+__all__ = ["TrainLogger", "check_preview_image", "normalize_image", "trim_metrics"]

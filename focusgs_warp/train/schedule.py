@@ -89,6 +89,10 @@ class WarmupCosine:
     """Step at which the cosine reaches ``min_lr_ratio`` (normally the run's max_steps)."""
     min_lr_ratio: float = 0.1
     """Final lr as a fraction of the base lr, in [0, 1]."""
+    anchor: tuple[int, float] | None = None
+    """``(step, factor)``: from ``step`` on, a cosine from ``factor`` down to ``min_lr_ratio`` at
+    ``total_steps`` replaces the original one (a resumed run whose ``total_steps`` changed keeps its lr
+    continuous this way: :meth:`replanned`). None: the plain warm-up + cosine."""
 
     def __post_init__(self) -> None:
         for name, minimum in (("warmup_steps", 0), ("total_steps", 1)):
@@ -100,10 +104,31 @@ class WarmupCosine:
         ratio = self.min_lr_ratio
         if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not 0.0 <= ratio <= 1.0:
             raise ValueError(f"min_lr_ratio: expected a number in [0, 1], got {ratio!r}")
+        if self.anchor is not None:
+            a_step, a_factor = self.anchor
+            if not (isinstance(a_step, int) and self.warmup_steps <= a_step and 0 <= a_factor <= 1):
+                raise ValueError(f"anchor: expected (step >= warmup_steps, factor in [0, 1]), got {self.anchor!r}")
+
+    def replanned(self, step: int, total_steps: int) -> "WarmupCosine":
+        """This schedule up to ``step``, then a cosine from its factor at ``step`` to ``min_lr_ratio`` at
+        the new ``total_steps``: the lr stays continuous at ``step`` and ends where a plain schedule ends.
+
+        During warm-up the plain schedule with the new total is already continuous (the cosine starts
+        at ``warmup_steps`` whatever the total), so no anchor is set there.
+        """
+        if step <= self.warmup_steps or total_steps <= step:
+            return WarmupCosine(self.warmup_steps, total_steps, self.min_lr_ratio)
+        return WarmupCosine(self.warmup_steps, total_steps, self.min_lr_ratio, (step, self(step)))
 
     def __call__(self, step: int) -> float:
         if step < 0:
             raise ValueError(f"step: expected an int >= 0, got {step}")
+        if self.anchor is not None and step >= self.anchor[0]:
+            a_step, a_factor = self.anchor
+            span = self.total_steps - a_step
+            progress = min(1.0, (step - a_step) / span) if span > 0 else 1.0
+            cosine = 0.5 * (1.0 + math.cos(math.pi * progress))
+            return self.min_lr_ratio + (a_factor - self.min_lr_ratio) * cosine
         if step < self.warmup_steps:
             return (step + 1) / self.warmup_steps
         span = self.total_steps - self.warmup_steps

@@ -43,8 +43,11 @@ import torch.nn as nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from focusgs_warp.train import distributed as du
-from focusgs_warp.train.checkpoint import (capture_rng_state, checkpoint_path, latest_checkpoint, load_checkpoint,
-                                           save_checkpoint)
+from focusgs_warp.errors import UserError
+from focusgs_warp.train import resume as resume_policy
+from focusgs_warp.train.checkpoint import (capture_rng_state, checkpoint_path, latest_checkpoint,
+                                           latest_intact_checkpoint, load_checkpoint, read_checkpoint,
+                                           remove_temp_files, save_checkpoint)
 from focusgs_warp.train.logging import TrainLogger
 from focusgs_warp.train.schedule import WarmupCosine, param_groups
 
@@ -52,9 +55,6 @@ log = logging.getLogger("focusgs_warp.train")
 
 LossFn = Callable[[nn.Module, object], tuple[torch.Tensor, Mapping[str, float]]]
 PreviewFn = Callable[[nn.Module, object], Mapping[str, torch.Tensor]]
-# Options that may change between a run and its resumption without breaking exactness of the math.
-_RESUME_FREE = {"max_steps", "log_every", "preview_every", "checkpoint_every", "keep_checkpoints", "out_dir",
-                "num_workers", "progress_bar", "tensorboard", "device"}
 
 
 @dataclass(frozen=True)
@@ -145,6 +145,8 @@ class TrainResult:
     """Last logged scalars (means over the logging window and over ranks)."""
     checksum: tuple[float, str]
     """:func:`parameter_checksum` of the final parameters (equal on every rank)."""
+    stop_signal: int | None = None
+    """The signal that stopped the run (SIGTERM / SIGINT; SIGTERM when another rank received it), else None."""
 
 
 def move_to_device(obj, device: torch.device):
@@ -180,12 +182,14 @@ class _StopSignals:
 
     def __init__(self) -> None:
         self.requested = False
+        self.signum: int | None = None
         self._old: dict = {}
 
     def _handle(self, signum, frame) -> None:
         if signum == signal.SIGINT and self.requested:
             raise KeyboardInterrupt
         self.requested = True
+        self.signum = signum
         log.warning("%s received: stopping after this step (Ctrl-C again to abort now)",
                     signal.Signals(signum).name)
 
@@ -213,13 +217,16 @@ class Trainer:
         preview_fn: ``preview_fn(model, batch) -> dict[str, image]`` with images [3, H, W] or [H, W],
             float in [0, 1] or uint8; called on rank 0 every ``cfg.preview_every`` steps with the
             unwrapped model in eval mode, under no_grad and a forked RNG (training RNG untouched).
-        config_dict: plain-data run config stored in every checkpoint (e.g. the whole YAML config).
+        config_dict: plain-data run config stored in every checkpoint (e.g. the whole YAML config);
+            on resume it is compared with the checkpoint's (:mod:`focusgs_warp.train.resume`).
+        extra: plain data stored in every checkpoint's ``extra`` (e.g. ``init_seed``).
         dist_info: from :func:`setup_distributed` (called with ``cfg.device`` when None).
     """
 
     def __init__(self, model: nn.Module, train_dataset: Dataset, loss_fn: LossFn, cfg: TrainerConfig, *,
                  collate_fn: Callable | None = None, preview_fn: PreviewFn | None = None,
-                 config_dict: Mapping | None = None, dist_info: du.DistInfo | None = None) -> None:
+                 config_dict: Mapping | None = None, extra: Mapping | None = None,
+                 dist_info: du.DistInfo | None = None) -> None:
         if not isinstance(model, nn.Module):
             raise TypeError(f"model: expected a torch.nn.Module, got {type(model).__name__}")
         if not isinstance(cfg, TrainerConfig):
@@ -231,6 +238,7 @@ class Trainer:
             raise TypeError("loss_fn: expected a callable, got None")
         self.cfg, self.loss_fn, self.preview_fn = cfg, loss_fn, preview_fn
         self.config_dict = dict(config_dict) if config_dict is not None else None
+        self.extra = dict(extra) if extra is not None else {}
         self.info = dist_info if dist_info is not None else du.setup_distributed(cfg.device)
         self.device = self.info.device
         if cfg.amp and self.device.type != "cuda":
@@ -239,7 +247,8 @@ class Trainer:
         groups = param_groups(self.model, lr=cfg.lr, weight_decay=cfg.weight_decay,
                               backbone_prefixes=cfg.backbone_prefixes, backbone_lr_mult=cfg.backbone_lr_mult)
         self.optimizer = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
-        self.scheduler = WarmupCosine(cfg.warmup_steps, cfg.max_steps, cfg.min_lr_ratio).build(self.optimizer)
+        self.schedule = WarmupCosine(cfg.warmup_steps, cfg.max_steps, cfg.min_lr_ratio)
+        self.scheduler = self.schedule.build(self.optimizer)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=cfg.amp)
         self._build_loader(train_dataset, collate_fn)
         self.checkpoint_dir = os.path.join(cfg.out_dir, "checkpoints")
@@ -267,6 +276,9 @@ class Trainer:
     # ----------------------------------------------------------------------------------------- fit
     def fit(self, *, resume: bool | str | os.PathLike = False) -> TrainResult:
         """Train up to ``cfg.max_steps``. ``resume``: True = latest checkpoint of out_dir, or a path."""
+        if du.is_main_process():  # debris of a checkpoint write that was killed
+            for path in remove_temp_files(self.checkpoint_dir):
+                log.warning("removed %s (left by an interrupted checkpoint write)", path)
         if resume:
             self._resume(resume)
         else:
@@ -279,6 +291,7 @@ class Trainer:
         try:
             with _StopSignals() as stop:
                 interrupted, scalars = self._loop(model, logger, stop)
+                signum = (stop.signum or signal.SIGTERM) if interrupted else None
         except KeyboardInterrupt:
             self._save_after_exception()
             raise
@@ -286,9 +299,9 @@ class Trainer:
             logger.close()
         if self._last_saved[0] != self.step:
             self.save()
-        return self._finish(interrupted, scalars)
+        return self._finish(interrupted, scalars, signum)
 
-    def _finish(self, interrupted: bool, scalars: dict) -> TrainResult:
+    def _finish(self, interrupted: bool, scalars: dict, signum: int | None = None) -> TrainResult:
         checksum = du.parameter_checksum(self.model)
         if self.info.distributed:
             print(f"[rank {self.info.rank}/{self.info.world_size}] step {self.step} parameter checksum "
@@ -297,13 +310,13 @@ class Trainer:
             log.info("step %d parameter checksum sum=%.17g sha256=%s", self.step, *checksum)
         path = self._last_saved[1] if du.is_main_process() else None
         return TrainResult(step=self.step, epoch=self.step // self.steps_per_epoch, interrupted=interrupted,
-                           checkpoint=path, scalars=scalars, checksum=checksum)
+                           checkpoint=path, scalars=scalars, checksum=checksum, stop_signal=signum)
 
     def _start_fresh(self) -> None:
         found = latest_checkpoint(self.checkpoint_dir)
         if found is not None:
-            raise ValueError(f"out_dir: {self.cfg.out_dir!r} already holds checkpoints (latest {found}); "
-                             "pass resume=True to continue that run or choose another out_dir")
+            raise UserError(f"trainer.out_dir: {self.cfg.out_dir!r} already holds checkpoints (latest {found}); "
+                             "pass --resume (resume=True) to continue that run or choose another out_dir")
         seed = self.cfg.seed + self.info.rank  # different dropout / augmentation per rank
         random.seed(seed)
         np.random.seed(seed)
@@ -412,8 +425,8 @@ class Trainer:
 
     # ---------------------------------------------------------------------------------- checkpoints
     def _checkpoint_extra(self) -> dict:
-        return {"steps_per_epoch": self.steps_per_epoch, "world_size": self.info.world_size,
-                "trainer": dataclasses.asdict(self.cfg)}
+        return {**self.extra, "steps_per_epoch": self.steps_per_epoch, "world_size": self.info.world_size,
+                "trainer": dataclasses.asdict(self.cfg), "schedule": resume_policy.schedule_to_dict(self.schedule)}
 
     def save(self) -> str | None:
         """Write the checkpoint of the current step (collective: every rank must call it)."""
@@ -447,26 +460,37 @@ class Trainer:
         log.warning("interrupted: saved %s (step %d)", path, self.step)
 
     def _resume(self, resume: bool | str | os.PathLike) -> None:
-        path = latest_checkpoint(self.checkpoint_dir) if resume is True else os.fspath(resume)
-        if path is None:
-            raise FileNotFoundError(f"resume: no checkpoint in {self.checkpoint_dir}")
+        if resume is True:
+            path, skipped = latest_intact_checkpoint(self.checkpoint_dir)
+            for bad, why in skipped:
+                warnings.warn(f"resume: skipped {bad} ({why}); falling back to an older checkpoint", stacklevel=3)
+            if path is None:
+                raise FileNotFoundError(f"resume: no readable checkpoint in {self.checkpoint_dir}"
+                                        + (f" ({len(skipped)} unreadable)" if skipped else ""))
+        else:
+            path = os.fspath(resume)
+        saved = read_checkpoint(path)
+        extra = saved.get("extra") or {}
+        changes = resume_policy.refused_changes(extra.get("trainer"), dataclasses.asdict(self.cfg),
+                                                saved.get("config"), self.config_dict)
+        resume_policy.check_resume_config(path, changes)  # before anything is restored or written
         loaded = load_checkpoint(path, model=self.model, optimizer=self.optimizer, scheduler=self.scheduler,
                                  scaler=self.scaler, rank=self.info.rank)
-        extra = loaded.extra or {}
         if (extra.get("steps_per_epoch"), extra.get("world_size")) != (self.steps_per_epoch, self.info.world_size):
             warnings.warn(f"{path}: saved with {extra.get('steps_per_epoch')} steps/epoch on "
                           f"{extra.get('world_size')} rank(s), now {self.steps_per_epoch} on "
                           f"{self.info.world_size}: the data order will differ from an uninterrupted run",
                           stacklevel=3)
-        saved = extra.get("trainer") or {}
-        current = dataclasses.asdict(self.cfg)
-        changed = sorted(k for k in current if k not in _RESUME_FREE and k in saved and saved[k] != current[k])
-        if changed:
-            warnings.warn(f"{path}: trainer options changed since the checkpoint: "
-                          + ", ".join(f"{k} {saved[k]!r} -> {current[k]!r}" for k in changed), stacklevel=3)
+        self._set_schedule(resume_policy.resumed_schedule(extra.get("schedule"), extra.get("trainer"), loaded.step,
+                                                          self.schedule))
         self.step = loaded.step
         self._last_saved = (loaded.step, path)
         log.info("resumed from %s at step %d", path, loaded.step)
+
+    def _set_schedule(self, schedule: WarmupCosine) -> None:
+        """Use ``schedule`` from the current step on (the optimiser's current lr is left as restored)."""
+        self.schedule = schedule
+        self.scheduler.lr_lambdas = [lambda step: schedule(step) for _ in self.scheduler.lr_lambdas]
 
 
 def _check_loss_output(out) -> tuple[torch.Tensor, dict[str, float]]:

@@ -1,0 +1,76 @@
+"""``focusgs train``: seeded initialisation, exit codes after a stop signal."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+
+import torch
+
+from focusgs_warp.cli import main
+from focusgs_warp.train.checkpoint import list_checkpoints, read_checkpoint
+from tiny_model import tiny_train_args
+
+ROOT = os.path.join(os.path.dirname(__file__), "..", "..")
+
+
+def test_two_fresh_runs_give_bitwise_equal_weights(tmp_path, tiny_dataset):
+    """Same config -> same initial weights and the same weights after 2 steps, whatever the global RNG did before."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    weights = []
+    try:
+        for offset in (11, 23):
+            torch.manual_seed(offset)  # a different global RNG state, as after a fresh `import torch`
+            assert main(tiny_train_args(tiny_dataset, str(tmp_path / str(offset)), "trainer.max_steps=2")) == 0
+            ckpt = read_checkpoint(list_checkpoints(tmp_path / str(offset) / "checkpoints")[-1])
+            assert ckpt["extra"]["init_seed"] == 0
+            weights.append(ckpt["model"])
+    finally:
+        torch.set_num_threads(threads)
+    assert weights[0].keys() == weights[1].keys()
+    for key in weights[0]:
+        assert torch.equal(weights[0][key], weights[1][key]), key
+
+
+def test_another_seed_gives_other_initial_weights(tmp_path, tiny_dataset):
+    from focusgs_warp.train.cli_train import build_model
+    from focusgs_warp.train.run import load_run_config
+
+    config = os.path.join(ROOT, "configs", "tiny", "focusgs.yaml")
+    a, seed_a = build_model(load_run_config(config))
+    b, seed_b = build_model(load_run_config(config, ["trainer.seed=1"]))
+    assert (seed_a, seed_b) == (0, 1)
+    assert not torch.equal(next(a.parameters()), next(b.parameters()))
+
+
+def test_shipped_demo_checkpoint_without_init_seed_still_loads():
+    from focusgs_warp.demo import ASSET
+    from focusgs_warp.train.run import model_from_checkpoint
+
+    model, cfg, ckpt = model_from_checkpoint(ASSET)
+    assert "init_seed" not in (ckpt.get("extra") or {}) and cfg.row == "focusgs"
+
+
+def test_sigterm_saves_then_exits_143(tmp_path, tiny_dataset):
+    """SIGTERM mid-run: a checkpoint of the stop step is written, the exit code is 143 and stderr says so."""
+    out = tmp_path / "run"
+    args = tiny_train_args(tiny_dataset, str(out), "trainer.max_steps=400", "trainer.log_every=1")
+    proc = subprocess.Popen([sys.executable, "-m", "focusgs_warp.cli", *args], cwd=ROOT, stderr=subprocess.PIPE,
+                            stdout=subprocess.PIPE, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    metrics = out / "metrics.jsonl"
+    try:
+        while not (metrics.is_file() and metrics.stat().st_size > 0):  # training has started
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            subprocess.run(["sleep", "0.2"])
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err.decode()[-2000:]
+    assert "interrupted by SIGTERM" in err.decode()
+    step = read_checkpoint(list_checkpoints(out / "checkpoints")[-1])["step"]
+    assert 0 < step < 400
