@@ -34,7 +34,7 @@ def build_sample(out: str, seed: int, resolution, device):
     scene = generate_scene(seed, os.path.join(out, f"scene_{seed:04d}.usda"))
     root = os.path.join(out, "data")
     build_dataset([scene], root, split="test", resolution=resolution, samples_per_scene=1, seed=seed,
-                  progress=False, device=device)
+                  progress=False, device=device, overwrite=True)
     return scene, BenchmarkDataset(root, "test")[0]
 
 

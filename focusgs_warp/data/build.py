@@ -19,8 +19,10 @@ On-disk format (``FORMAT_VERSION``), under ``out_dir/<split>/``:
   ``disparity [18, H, W]`` (DA-v2-like relative disparity per target view; the dataset turns it into the
   PCC reference with Omni-Scene's post-processing). See ``focusgs_warp.data.pseudo_depth``.
 
-Every sample folder is written under a temporary name and renamed when complete; the manifest is written
-last (temp file + ``os.replace``), so a crashed build never leaves a readable, partial sample.
+A build renders into a temporary folder beside the split and moves the samples in at the end, the
+manifest last (temp file + ``os.replace``): a failed or crashed build never leaves a readable, partial
+sample, and the manifest lists exactly the samples of the split (a second build merges into it:
+:func:`build_dataset`).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ import numpy as np
 from focusgs_warp.checks import check_positive_int
 from focusgs_warp.data import pseudo_depth as pdepth
 from focusgs_warp.data import rig as rigmod
+from focusgs_warp.errors import DataError
 
 FORMAT_VERSION = "focusgs-synthetic/1"
 BUILDER_VERSION = "focusgs-build/1"
@@ -159,20 +162,32 @@ def _write_json_atomic(path: str, data: dict) -> None:
             os.remove(tmp)
 
 
+_COMPATIBLE = ("format", "builder", "scene_generator", "resolution", "spp", "seed")
+"""Manifest fields that must agree for new samples to be merged into an existing split."""
+
+
 def build_dataset(scenes, out_dir, *, split: str, resolution: str = "224x400", samples_per_scene: int = 8,
-                  seed: int = 0, spp: int = 4, device="cpu", progress: bool = True) -> dict:
+                  seed: int = 0, spp: int = 4, device="cpu", progress: bool = True, overwrite: bool = False) -> dict:
     """Render ``samples_per_scene`` bins from each USD scene into ``out_dir/<split>/``; returns the manifest.
+
+    The split's ``manifest.json`` is the truth about what the split holds. Into an existing split the new
+    samples are merged (a sample of the same key, i.e. the same scene name and index, is replaced); that
+    needs the same format, builder and scene-generator versions, resolution, spp and seed, else a
+    :class:`~focusgs_warp.errors.DataError` names the fields (``overwrite=True`` replaces the split).
+    Every argument and scene is checked before anything is written; samples are rendered into a
+    temporary folder beside the split and moved in at the end, so a failed build leaves the previous
+    split exactly as it was (and creates no split folder).
 
     Args:
         scenes: USD stage files written by ``focusgs scenes generate`` (they hold the ego path).
-        out_dir: dataset root; ``<split>/`` is created (existing samples of the same keys are replaced).
+        out_dir: dataset root; the split goes in ``<out_dir>/<split>/``.
         split: "train", "val" or "test".
-        resolution: "224x400" or "112x200".
+        resolution: "224x400", "112x200", ... or (H, W).
         samples_per_scene: bins per scene, spread along the ego path.
         seed: seeds sample placement and the pseudo depths.
         spp: RGB samples per pixel. device: torch device to ray-cast on.
+        overwrite: replace an existing split instead of merging into it.
     """
-    from pxr import Usd
     from tqdm import tqdm
 
     from focusgs_warp.data.scene_gen import GENERATOR_VERSION, read_ego_path
@@ -181,41 +196,110 @@ def build_dataset(scenes, out_dir, *, split: str, resolution: str = "224x400", s
         raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
     check_positive_int("samples_per_scene", samples_per_scene)
     check_positive_int("seed", seed, minimum=0)
+    check_positive_int("spp", spp)
     rig = rigmod.nuscenes_rig(resolution)
+    stages = _open_scenes(scenes)
+    split_dir = os.path.join(os.fspath(out_dir), split)
+    manifest = {
+        "format": FORMAT_VERSION, "builder": BUILDER_VERSION, "scene_generator": GENERATOR_VERSION,
+        "split": split, "resolution": [rig.height, rig.width], "seed": seed, "spp": spp,
+        "camera_names": list(rig.names), "view_names": view_names(), "world_frame": "lidar_of_frame0",
+        "depth_dtype": "float16", "samples": [],
+    }
+    old = None if overwrite else _existing_manifest(split_dir, manifest)
+    for scene, stage in stages:  # read every ego path before rendering anything
+        _placements(os.path.splitext(os.path.basename(scene))[0], read_ego_path(stage), 0, samples_per_scene, seed)
+    created_root = not os.path.isdir(os.fspath(out_dir))
+    os.makedirs(os.fspath(out_dir), exist_ok=True)
+    staging = tempfile.mkdtemp(prefix=f".tmp-build-{split}-", dir=os.fspath(out_dir))
+    try:
+        bar = tqdm(total=len(stages) * samples_per_scene, desc=f"data build {split}", unit="sample",
+                   disable=not progress)
+        for index, (scene, stage) in enumerate(stages):
+            stem = os.path.splitext(os.path.basename(scene))[0]
+            ego_path = read_ego_path(stage)
+            scene_info = stage.GetRootLayer().customLayerData.get("focusgs", {})
+            sha = _sha256(scene)
+            for place in _placements(stem, ego_path, index, samples_per_scene, seed):
+                rendered = _render_sample(stage, ego_path, rig, place, spp=spp, device=device)
+                _write_sample(os.path.join(staging, place.key), rendered, place)
+                manifest["samples"].append({"key": place.key, "scene": os.path.basename(scene), "scene_sha256": sha,
+                                            "scene_seed": scene_info.get("seed"), "ego_arc_m": list(place.arc),
+                                            "seed": place.seed})
+                bar.update(1)
+        bar.close()
+        _swap_in(staging, split_dir, manifest, old)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        if created_root and not os.listdir(os.fspath(out_dir)):
+            os.rmdir(os.fspath(out_dir))
+        raise
+    return manifest
+
+
+def _open_scenes(scenes) -> list:
+    """(path, Usd.Stage) of every scene, checked before anything is written."""
+    from focusgs_warp.io.usd_open import open_stage
+
     scenes = [os.fspath(s) for s in scenes]
     if not scenes:
         raise ValueError("scenes: expected at least one USD scene file")
     stems = [os.path.splitext(os.path.basename(s))[0] for s in scenes]
     if len(set(stems)) != len(stems):
-        raise ValueError(f"scenes: file names must be unique (they name the samples), got {stems}")
-    split_dir = os.path.join(os.fspath(out_dir), split)
-    os.makedirs(split_dir, exist_ok=True)
-    entries = []
-    bar = tqdm(total=len(scenes) * samples_per_scene, desc=f"data build {split}", unit="sample",
-               disable=not progress)
-    for index, (scene, stem) in enumerate(zip(scenes, stems)):
-        if not os.path.isfile(scene):
-            raise FileNotFoundError(f"scene file not found: {scene!r}")
-        stage = Usd.Stage.Open(scene)
-        if stage is None:
-            raise ValueError(f"{scene!r}: could not open USD stage")
-        ego_path = read_ego_path(stage)
-        scene_info = stage.GetRootLayer().customLayerData.get("focusgs", {})
-        for place in _placements(stem, ego_path, index, samples_per_scene, seed):
-            rendered = _render_sample(stage, ego_path, rig, place, spp=spp, device=device)
-            _write_sample(os.path.join(split_dir, place.key), rendered, place)
-            entries.append({"key": place.key, "scene": os.path.basename(scene), "scene_sha256": _sha256(scene),
-                            "scene_seed": scene_info.get("seed"), "ego_arc_m": list(place.arc), "seed": place.seed})
-            bar.update(1)
-    bar.close()
-    manifest = {
-        "format": FORMAT_VERSION, "builder": BUILDER_VERSION, "scene_generator": GENERATOR_VERSION,
-        "split": split, "resolution": [rig.height, rig.width], "seed": seed, "spp": spp,
-        "camera_names": list(rig.names), "view_names": view_names(), "world_frame": "lidar_of_frame0",
-        "depth_dtype": "float16", "samples": entries,
-    }
+        raise DataError(f"--scenes: file names must be unique (they name the samples), got {stems}")
+    out = []
+    for scene in scenes:
+        out.append((scene, open_stage(scene, what="--scenes")))
+    return out
+
+
+def _existing_manifest(split_dir: str, new: dict) -> dict | None:
+    """The manifest of an existing split that ``new`` may be merged into; None when there is no split."""
+    if not os.path.exists(split_dir):
+        return None
+    path = os.path.join(split_dir, "manifest.json")
+    if not os.path.isfile(path):
+        if os.path.isdir(split_dir) and not os.listdir(split_dir):
+            return None
+        raise DataError(f"{split_dir}: exists but holds no manifest.json (not a split of `focusgs data build`); "
+                        "pass --overwrite to replace it")
+    try:
+        with open(path) as f:
+            old = json.load(f)
+        old["samples"] = list(old["samples"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"{path}: unreadable manifest ({exc}); pass --overwrite to replace the split") from exc
+    differ = [k for k in _COMPATIBLE if old.get(k) != new[k]]
+    if differ:
+        listing = ", ".join(f"{k} {old.get(k)!r} (new {new[k]!r})" for k in differ)
+        raise DataError(f"{split_dir}: cannot add samples to this split, it was built with other settings: "
+                        f"{listing}; use the same settings, another --out, or --overwrite to replace the split")
+    return old
+
+
+def _swap_in(staging: str, split_dir: str, manifest: dict, old: dict | None) -> None:
+    """Move the staged samples into the split and write the merged manifest (last, atomically)."""
+    if old is None or not os.path.isdir(split_dir):
+        _write_json_atomic(os.path.join(staging, "manifest.json"), manifest)
+        os.chmod(staging, _umask_mode(0o777))
+        if os.path.exists(split_dir):  # overwrite: the old split goes only once the new one is complete
+            trash = tempfile.mkdtemp(prefix=".tmp-old-", dir=os.path.dirname(split_dir))
+            os.replace(split_dir, os.path.join(trash, "split"))
+            os.replace(staging, split_dir)
+            shutil.rmtree(trash)
+        else:
+            os.replace(staging, split_dir)
+        return
+    new_keys = {e["key"] for e in manifest["samples"]}
+    kept = [e for e in old["samples"] if e["key"] not in new_keys]
+    for entry in manifest["samples"]:
+        target = os.path.join(split_dir, entry["key"])
+        if os.path.exists(target):
+            shutil.rmtree(target)
+        os.replace(os.path.join(staging, entry["key"]), target)
+    manifest["samples"] = kept + manifest["samples"]
     _write_json_atomic(os.path.join(split_dir, "manifest.json"), manifest)
-    return manifest
+    shutil.rmtree(staging)
 
 
 __all__ = ["BUILDER_VERSION", "FORMAT_VERSION", "SPLITS", "build_dataset", "view_names"]

@@ -18,6 +18,7 @@ import torch
 
 from focusgs_warp.data.pseudo_depth import relative_depth_from_disparity
 from focusgs_warp.data.sample import Sample, Views
+from focusgs_warp.errors import DataError
 
 NUM_TARGETS = 18
 NUM_INPUTS = 6
@@ -30,7 +31,7 @@ def _read_json(path: str) -> dict:
         with open(path) as f:
             return json.load(f)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path!r}: corrupt JSON ({exc})") from exc
+        raise DataError(f"{path!r}: corrupt JSON ({exc})") from exc
 
 
 def _read_png(path: str, shape: tuple[int, int]) -> np.ndarray:
@@ -42,9 +43,9 @@ def _read_png(path: str, shape: tuple[int, int]) -> np.ndarray:
         with Image.open(path) as img:
             arr = np.asarray(img.convert("RGB"))
     except Exception as exc:  # PIL raises several types for truncated / non-image files
-        raise ValueError(f"{path!r}: corrupt or unreadable PNG ({exc})") from exc
+        raise DataError(f"{path!r}: corrupt or unreadable PNG ({exc})") from exc
     if arr.shape[:2] != shape:
-        raise ValueError(f"{path!r}: expected a {shape[0]}x{shape[1]} image, got {arr.shape[0]}x{arr.shape[1]}")
+        raise DataError(f"{path!r}: expected a {shape[0]}x{shape[1]} image, got {arr.shape[0]}x{arr.shape[1]}")
     return arr
 
 
@@ -56,14 +57,14 @@ def _read_arrays(path: str, shape: tuple[int, int]) -> dict[str, np.ndarray]:
         with np.load(path) as data:
             out = {k: np.asarray(data[k], dtype=np.float32) for k in want if k in data.files}
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-        raise ValueError(f"{path!r}: corrupt npz archive ({exc})") from exc
+        raise DataError(f"{path!r}: corrupt npz archive ({exc})") from exc
     for key, count in want.items():
         if key not in out:
-            raise ValueError(f"{path!r}: missing array {key!r}")
+            raise DataError(f"{path!r}: missing array {key!r}")
         if out[key].shape != (count, *shape):
-            raise ValueError(f"{path!r}: {key} expected shape {[count, *shape]}, got {list(out[key].shape)}")
+            raise DataError(f"{path!r}: {key} expected shape {[count, *shape]}, got {list(out[key].shape)}")
         if not np.isfinite(out[key]).all():
-            raise ValueError(f"{path!r}: {key} contains NaN or inf")
+            raise DataError(f"{path!r}: {key} contains NaN or inf")
     return out
 
 
@@ -72,13 +73,13 @@ def _read_cameras(path: str) -> dict:
     for key, shape in (("Ks", (NUM_TARGETS, 3, 3)), ("viewmats", (NUM_TARGETS, 4, 4))):
         value = np.asarray(cams.get(key, []), dtype=np.float64)
         if value.shape != shape:
-            raise ValueError(f"{path!r}: {key} expected shape {list(shape)}, got {list(value.shape)}")
+            raise DataError(f"{path!r}: {key} expected shape {list(shape)}, got {list(value.shape)}")
         cams[key] = value
     for key in ("names", "novel", "input_index"):
         if key not in cams:
-            raise ValueError(f"{path!r}: missing key {key!r}")
+            raise DataError(f"{path!r}: missing key {key!r}")
     if len(cams["input_index"]) != NUM_INPUTS:
-        raise ValueError(f"{path!r}: input_index expected {NUM_INPUTS} entries, got {len(cams['input_index'])}")
+        raise DataError(f"{path!r}: input_index expected {NUM_INPUTS} entries, got {len(cams['input_index'])}")
     return cams
 
 
@@ -96,7 +97,7 @@ def load_sample(folder: str, *, size: tuple[int, int], key: str | None = None) -
     try:
         rel = np.stack([relative_depth_from_disparity(d) for d in arrays["disparity"]])
     except ValueError as exc:
-        raise ValueError(f"{os.path.join(folder, 'arrays.npz')!r}: bad disparity ({exc})") from exc
+        raise DataError(f"{os.path.join(folder, 'arrays.npz')!r}: bad disparity ({exc})") from exc
     return Sample(key=key or os.path.basename(folder), inputs=inputs, targets=targets,
                   pseudo_depth=f32(arrays["pseudo_depth"]), pseudo_conf=f32(arrays["pseudo_conf"]),
                   target_rel_depth=f32(rel), novel=[bool(n) for n in cams["novel"]])
@@ -109,24 +110,24 @@ class BenchmarkDataset(torch.utils.data.Dataset):
         from focusgs_warp.data.build import FORMAT_VERSION, SPLITS
 
         if split not in SPLITS:
-            raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
+            raise DataError(f"split: expected one of {SPLITS}, got {split!r}")
         self.split_dir = os.path.join(os.fspath(root), split)
         path = os.path.join(self.split_dir, "manifest.json")
         self.manifest = _read_json(path)
         if self.manifest.get("format") != FORMAT_VERSION:
-            raise ValueError(f"{path!r}: expected format {FORMAT_VERSION!r}, got {self.manifest.get('format')!r}")
+            raise DataError(f"{path!r}: expected format {FORMAT_VERSION!r}, got {self.manifest.get('format')!r}")
         try:
             self.size = tuple(int(s) for s in self.manifest["resolution"])
             self.keys = [entry["key"] for entry in self.manifest["samples"]]
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"{path!r}: malformed manifest ({exc!r})") from exc
+            raise DataError(f"{path!r}: malformed manifest ({exc!r})") from exc
 
     def __len__(self) -> int:
         return len(self.keys)
 
     def __getitem__(self, index: int) -> Sample:
         if not -len(self) <= index < len(self):
-            raise IndexError(f"index: expected an int in [0, {len(self)}), got {index}")
+            raise IndexError(f"index: expected an int in [-{len(self)}, {len(self)}), got {index}")
         key = self.keys[index]
         return load_sample(os.path.join(self.split_dir, key), size=self.size, key=key)
 

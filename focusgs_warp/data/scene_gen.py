@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from focusgs_warp.errors import DataError
+
 GENERATOR_VERSION = "focusgs-scene-gen/1"
 TIME_CODES_PER_SECOND = 12.0
 EGO_SPEED_MPS = 8.0  # ego speed along its path, m/s (a 3.2 m bin then spans 0.4 s)
@@ -397,13 +399,12 @@ def read_ego_path(stage_or_path) -> EgoPath:
 
     stage = stage_or_path
     if not isinstance(stage_or_path, Usd.Stage):
-        path = os.fspath(stage_or_path)
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"USD stage not found: {path!r}")
-        stage = Usd.Stage.Open(path)
+        from focusgs_warp.io.usd_open import open_stage
+
+        stage = open_stage(stage_or_path, what="USD stage")
     data = stage.GetRootLayer().customLayerData.get("focusgs")
     if not data or "egoPath" not in data:
-        raise ValueError(f"{stage.GetRootLayer().identifier!r}: no customLayerData['focusgs']['egoPath'] "
+        raise DataError(f"{stage.GetRootLayer().identifier!r}: no customLayerData['focusgs']['egoPath'] "
                          "(not written by focusgs scenes generate?)")
     points = np.array([[p[0], p[1], p[2]] for p in data["egoPath"]], dtype=np.float64)
     return EgoPath(points=points, speed=float(data.get("egoSpeedMps", EGO_SPEED_MPS)))

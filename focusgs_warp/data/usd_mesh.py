@@ -84,16 +84,9 @@ def _open(path):
 
     if isinstance(path, Usd.Stage):
         return path
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"USD stage not found: {path!r}")
-    try:
-        stage = Usd.Stage.Open(path)
-    except Exception as exc:  # pxr raises Tf.ErrorException on a corrupt layer
-        raise ValueError(f"{path!r}: could not open USD stage ({str(exc).strip()[:200]})") from exc
-    if stage is None:
-        raise ValueError(f"{path!r}: could not open USD stage")
-    return stage
+    from focusgs_warp.io.usd_open import open_stage
+
+    return open_stage(path, what="USD stage")
 
 
 def _stage_transform(stage) -> np.ndarray:

@@ -245,18 +245,21 @@ def export_gaussian_sequence(frames: Sequence[Gaussians | Mapping[str, Gaussians
 # --------------------------------------------------------------------------------------------- import
 def open_stage(path):
     """Open a USD file, reloading a layer that this process already holds (files are replaced atomically)."""
-    from pxr import Sdf, Usd
+    from pxr import Sdf, Tf
+
+    from focusgs_warp.io.usd_open import UsdReadError, pxr_message
+    from focusgs_warp.io.usd_open import open_stage as open_checked
 
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"path: no such USD file {path!r}")
     layer = Sdf.Layer.Find(os.path.abspath(path))
     if layer is not None:
-        layer.Reload(True)
-    stage = Usd.Stage.Open(path)
-    if stage is None:
-        raise ValueError(f"path: USD could not open {path!r}")
-    return stage
+        try:
+            layer.Reload(True)
+        except Tf.ErrorException as exc:
+            raise UsdReadError(f"path: {path!r} is not a readable USD file ({pxr_message(exc)})") from None
+    return open_checked(path)
 
 
 def _read(prim, name: str, time):
