@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -40,6 +41,9 @@ def from_dict(cls: type[T], data: Mapping[str, Any] | None, *, path: str = "") -
     except ConfigError:
         raise
     except (TypeError, ValueError) as exc:
+        field_name = re.split(r"[\[.:\s]", str(exc), maxsplit=1)[0]
+        if field_name in names:  # "kernel_size: expected ..." -> "model.ambiguity.kernel_size: expected ..."
+            raise ConfigError(_join(path, str(exc))) from exc
         raise ConfigError(f"{path or cls.__name__}: {exc}") from exc
 
 

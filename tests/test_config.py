@@ -51,7 +51,7 @@ def test_errors_name_the_field_path():
         from_dict(Outer, {"inner": {"kind": "z"}})
     with pytest.raises(ConfigError, match=r"mode: expected one of \['a', 'b'\]"):
         from_dict(Outer, {"mode": "c"})
-    with pytest.raises(ConfigError, match=r"inner: n: expected >= 1"):
+    with pytest.raises(ConfigError, match=r"inner\.n: expected >= 1"):
         from_dict(Outer, {"inner": {"n": 0}})
     with pytest.raises(ConfigError, match=r"inner\.size: expected 2 items"):
         from_dict(Outer, {"inner": {"size": [1]}})

@@ -17,6 +17,9 @@ from collections.abc import Callable, Sequence
 
 import torch
 
+from focusgs_warp.atomic import umask_mode
+from focusgs_warp.errors import writing
+
 
 def device_name(device: torch.device | str) -> str:
     """Human-readable name of the device: the GPU's product name, or the CPU's and its core count."""
@@ -69,8 +72,23 @@ def write_json(path: str, payload: dict) -> None:
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".json")
     try:
-        with os.fdopen(fd, "w") as f:
+        with writing(path), os.fdopen(fd, "w") as f:
             json.dump(payload, f, indent=2)
+        os.chmod(tmp, umask_mode(0o666))  # mkstemp creates 0600
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def write_text(path: str, text: str) -> None:
+    """Write ``text`` atomically with the user's umask (temp file in the same folder, then rename)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".txt")
+    try:
+        with writing(path), os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.chmod(tmp, umask_mode(0o666))
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)

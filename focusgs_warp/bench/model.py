@@ -12,14 +12,16 @@ from __future__ import annotations
 
 import argparse
 
+from focusgs_warp import cli_types
+
 DEFAULT_ROWS = "pixel_baseline,depth_init,focusgs,omni_like"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None, help="cpu or cuda[:i] (default: cuda if available)")
-    parser.add_argument("--rows", default=DEFAULT_ROWS, help="comma-separated rows of focusgs_warp.model.presets")
+    parser.add_argument("--rows", default=DEFAULT_ROWS, type=cli_types.rows, help="comma-separated rows of focusgs_warp.model.presets")
     parser.add_argument("--scale", choices=("paper", "cpu"), default=None, help="preset scale (default: paper on CUDA, cpu on CPU)")
-    parser.add_argument("--resolution", default=None, help="HxW (default 224x400 for paper, 112x200 for cpu)")
+    parser.add_argument("--resolution", default=None, type=cli_types.size_hw, help="HxW (default 224x400 for paper, 112x200 for cpu)")
     parser.add_argument("--repeats", type=int, default=None, help="timed runs per row (default 10 GPU, 2 CPU)")
     parser.add_argument("--out", default="bench_results/model.json", help="JSON output path")
 
@@ -86,11 +88,7 @@ def main(args) -> int:
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     on_gpu = device.type == "cuda"
     scale = args.scale or ("paper" if on_gpu else "cpu")
-    res = args.resolution or ("224x400" if scale == "paper" else "112x200")
-    try:
-        height, width = (int(x) for x in res.lower().split("x"))
-    except ValueError:
-        raise SystemExit(f"--resolution: expected HxW like 224x400, got {res!r}") from None
+    height, width = args.resolution or ((224, 400) if scale == "paper" else (112, 200))
     repeats = args.repeats or (10 if on_gpu else 2)
     rows = [bench_row(r.strip(), scale, height, width, device, repeats) for r in args.rows.split(",") if r.strip()]
     print(f"focusgs bench model on {device_name(device)}; {scale} presets at {height}x{width}, batch 1, "

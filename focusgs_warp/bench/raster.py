@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import math
 
+from focusgs_warp import cli_types
+
 CASES = {
     "a": dict(n=597_600, views=18, width=400, height=224),
     "b": dict(n=2_307_072, views=18, width=400, height=224),
@@ -23,7 +25,7 @@ CASES = {
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None, help="cpu or cuda[:i] (default: cuda if available)")
-    parser.add_argument("--cases", default="abc", help="which cases to run, e.g. 'ab'")
+    parser.add_argument("--cases", default="abc", type=cli_types.letters("abc"), help="which cases to run, e.g. 'ab'")
     parser.add_argument("--cpu-scale", type=int, default=100, help="divide Gaussian counts by this on CPU")
     parser.add_argument("--repeats", type=int, default=None, help="timed runs per case (default 20 GPU, 3 CPU)")
     parser.add_argument("--no-gsplat", action="store_true", help="skip the gsplat comparison")

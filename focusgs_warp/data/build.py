@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from focusgs_warp.atomic import umask_mode
 from focusgs_warp.checks import check_positive_int
 from focusgs_warp.data import pseudo_depth as pdepth
 from focusgs_warp.data import rig as rigmod
@@ -75,12 +76,6 @@ def _placements(stem: str, path, scene_index: int, count: int, seed: int) -> lis
                               seed=sample_seed))
     return out
 
-
-def _umask_mode(mode: int) -> int:
-    """``mode`` under the process umask (temp files and folders are created 0600 / 0700)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return mode & ~mask
 
 
 def _sha256(path: str) -> str:
@@ -141,7 +136,7 @@ def _write_sample(folder: str, rendered: dict, place: _Placement) -> None:
                    "names": view_names(), "novel": [True] * 12 + [False] * 6, "input_index": list(range(12, 18))}
         with open(os.path.join(tmp, "cameras.json"), "w") as f:
             json.dump(cameras, f)
-        os.chmod(tmp, _umask_mode(0o777))
+        os.chmod(tmp, umask_mode(0o777))
         if os.path.exists(folder):
             shutil.rmtree(folder)
         os.replace(tmp, folder)
@@ -155,7 +150,7 @@ def _write_json_atomic(path: str, data: dict) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             json.dump(data, f, indent=1)
-        os.chmod(tmp, _umask_mode(0o666))
+        os.chmod(tmp, umask_mode(0o666))
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -281,7 +276,7 @@ def _swap_in(staging: str, split_dir: str, manifest: dict, old: dict | None) -> 
     """Move the staged samples into the split and write the merged manifest (last, atomically)."""
     if old is None or not os.path.isdir(split_dir):
         _write_json_atomic(os.path.join(staging, "manifest.json"), manifest)
-        os.chmod(staging, _umask_mode(0o777))
+        os.chmod(staging, umask_mode(0o777))
         if os.path.exists(split_dir):  # overwrite: the old split goes only once the new one is complete
             trash = tempfile.mkdtemp(prefix=".tmp-old-", dir=os.path.dirname(split_dir))
             os.replace(split_dir, os.path.join(trash, "split"))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from focusgs_warp.cli_types import count, size_hw
+
 
 def _resolution(text: str):
     """'224x400' -> the named rig size; any other 'HxW' -> (H, W) ints."""
@@ -11,25 +13,7 @@ def _resolution(text: str):
 
     if text in RESOLUTIONS:
         return text
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HxW like 224x400, got {text!r}") from None
-    if h < 16 or w < 16:
-        raise argparse.ArgumentTypeError(f"expected H, W >= 16, got {text!r}")
-    return (h, w)
-
-
-def _count(minimum: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an int >= {minimum}, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected an int >= {minimum}, got {value}")
-        return value
-    return parse
+    return size_hw(text)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,9 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", required=True, choices=("train", "val", "test"))
     parser.add_argument("--resolution", default="224x400", type=_resolution,
                         help="HxW: the rig's 1600x900 calibration scaled exactly (224x400, 112x200, 56x100, ...)")
-    parser.add_argument("--samples-per-scene", type=_count(1), default=8, help="bins per scene (default 8)")
-    parser.add_argument("--seed", type=_count(0), default=0, help="placement / pseudo-depth seed (default 0)")
-    parser.add_argument("--spp", type=_count(1), default=4, help="RGB samples per pixel (default 4)")
+    parser.add_argument("--samples-per-scene", type=count(1), default=8, help="bins per scene (default 8)")
+    parser.add_argument("--seed", type=count(0), default=0, help="placement / pseudo-depth seed (default 0)")
+    parser.add_argument("--spp", type=count(1), default=4, help="RGB samples per pixel (default 4)")
     parser.add_argument("--device", default="cpu", help="ray-casting device: cpu or cuda[:N] (default cpu)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing split (default: merge the new samples into its manifest)")

@@ -5,14 +5,16 @@ from __future__ import annotations
 import argparse
 import os
 
+from focusgs_warp.cli_types import count
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="a checkpoint written by focusgs train")
     parser.add_argument("--data", default=None, help="dataset root (default: the run config's data.root)")
     parser.add_argument("--split", default=None, help="split (default: the run config's data.eval_split)")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
-    parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N samples")
-    parser.add_argument("--warmup", type=int, default=2, help="samples left out of the latency medians")
+    parser.add_argument("--limit", type=count(1), default=None, help="evaluate only the first N samples")
+    parser.add_argument("--warmup", type=count(0), default=2, help="samples left out of the latency medians")
     parser.add_argument("--vgg-weights", default=None, help="local VGG16 weights for LPIPS")
     parser.add_argument("--out", default=None, help="JSON path (default: next to the checkpoint); .md beside it")
 
@@ -29,7 +31,7 @@ def main(args) -> int:
 
     import torch
 
-    from focusgs_warp.bench.common import write_json
+    from focusgs_warp.bench.common import write_json, write_text
     from focusgs_warp.eval.evaluate import evaluate
     from focusgs_warp.train.run import default_device, model_from_checkpoint, open_dataset
 
@@ -44,9 +46,8 @@ def main(args) -> int:
     result = evaluate(model, (dataset[i] for i in range(n)), device=device, warmup=args.warmup,
                       lpips_fn=lpips_fn, lpips_note=note)
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.checkpoint)), "eval.json")
-    write_json(out, {"checkpoint": os.path.abspath(args.checkpoint), "row": cfg.row, **result.to_dict()})
     table = result.markdown(title=f"{cfg.row} ({os.path.basename(args.checkpoint)})")
-    with open(os.path.splitext(out)[0] + ".md", "w") as f:
-        f.write(table + "\n")
-    print(table)
+    print(table, flush=True)  # first: a failed write below must not lose the computed metrics
+    write_json(out, {"checkpoint": os.path.abspath(args.checkpoint), "row": cfg.row, **result.to_dict()})
+    write_text(os.path.splitext(out)[0] + ".md", table + "\n")
     return 0

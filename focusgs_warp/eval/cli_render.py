@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import os
 
+from focusgs_warp.cli_types import count
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="a checkpoint written by focusgs train")
     parser.add_argument("--data", default=None, help="dataset root (default: the run config's data.root)")
     parser.add_argument("--split", default=None, help="split (default: data.eval_split)")
-    parser.add_argument("--index", type=int, default=0, help="sample index in the split")
+    parser.add_argument("--index", type=count(0), default=0, help="sample index in the split (0-based)")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
     parser.add_argument("--out", required=True, help="output folder")
 
@@ -42,8 +44,10 @@ def save_views(rgb, names, folder: str) -> list[str]:
 
 
 def _write_bytes_atomic(path: str, data: bytes) -> None:
+    from focusgs_warp.errors import writing
+
     tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
+    with writing(path), open(tmp, "wb") as f:
         f.write(data)
     os.replace(tmp, path)
 
@@ -53,13 +57,18 @@ def main(args) -> int:
 
     import torch
 
+    from focusgs_warp.errors import UserError
     from focusgs_warp.train.objective import render
     from focusgs_warp.train.run import default_device, model_from_checkpoint, open_dataset
 
     device = torch.device(args.device) if args.device else default_device()
     model, cfg, _ = model_from_checkpoint(args.checkpoint, device=device)
     data = dataclasses.replace(cfg.data, root=args.data) if args.data else cfg.data
-    dataset = open_dataset(data, args.split or data.eval_split)
+    split = args.split or data.eval_split
+    dataset = open_dataset(data, split)
+    if args.index >= len(dataset):
+        raise UserError(f"--index: expected an int in [0, {len(dataset)}) (the samples of split {split!r}), "
+                        f"got {args.index}")
     sample = dataset[args.index].to(device)
     with torch.no_grad():
         recon = model(sample)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
 _USD = (".usd", ".usda", ".usdc")
 
@@ -54,6 +53,7 @@ def _read(args) -> dict:
 
 
 def main(args: argparse.Namespace) -> int:
+    from focusgs_warp.errors import UserError
     from focusgs_warp.io.ply import export_ply
     from focusgs_warp.io.usd import export_gaussians
     from focusgs_warp.model.gaussians import Gaussians
@@ -69,9 +69,8 @@ def main(args: argparse.Namespace) -> int:
             export_gaussians(parts, args.out, preview_points=args.preview_points)
         else:
             raise ValueError(f"--out: expected a .ply or {'/'.join(_USD)} path, got {args.out!r}")
-    except (ValueError, TypeError, FileNotFoundError) as e:
-        print(f"focusgs export: error: {e}", file=sys.stderr)
-        return 2
+    except (ValueError, TypeError) as e:  # bad arguments or file contents: a user error (exit 2, one line)
+        raise e if isinstance(e, UserError) else UserError(str(e)) from e
     total = sum(g.count for g in parts.values())
     listing = ", ".join(f"{k} ({g.count})" for k, g in parts.items())
     print(f"wrote {args.out}: {total} Gaussians [{listing}]")

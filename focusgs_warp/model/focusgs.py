@@ -63,6 +63,10 @@ class AmbiguityConfig:
     """``learned`` source: weight of the head's BCE loss towards the oracle error mask."""
 
     def __post_init__(self) -> None:
+        from focusgs_warp.ops.ambiguity import check_depth_range, check_kernel_size
+
+        check_kernel_size(self.kernel_size)
+        check_depth_range(self.depth_range)
         check_finite_float("tau_g", self.tau_g, minimum=0.0)
         check_finite_float("kappa_rel", self.kappa_rel, minimum=0.0)
         check_finite_float("kappa_abs", self.kappa_abs, minimum=0.0)

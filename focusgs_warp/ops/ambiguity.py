@@ -47,7 +47,7 @@ def check_kernel_size(kernel_size) -> int:
     return kernel_size
 
 
-def _check_depth_range(depth_range) -> tuple[float, float]:
+def check_depth_range(depth_range) -> tuple[float, float]:
     if not isinstance(depth_range, (tuple, list)) or len(depth_range) != 2:
         raise TypeError(f"depth_range: expected a (min, max) pair, got {depth_range!r}")
     lo = check_finite_float("depth_range[0]", depth_range[0])
@@ -79,7 +79,7 @@ def ambiguity_mask(
     check_tensor("depth", depth, ("V", "H", "W"), dtype=torch.float32, finite=True)
     tau_g = check_finite_float("tau_g", tau_g, minimum=0.0)
     check_kernel_size(kernel_size)
-    lo, hi = _check_depth_range(depth_range)
+    lo, hi = check_depth_range(depth_range)
     depth = depth.contiguous()
     grad_mag = torch.empty_like(depth)
     boundary = torch.empty(depth.shape, dtype=torch.bool, device=depth.device)

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from focusgs_warp.atomic import umask_mode
 from focusgs_warp.errors import UserError, writing
 
 FORMAT = "focusgs-train-checkpoint-v1"
@@ -166,7 +167,7 @@ def _atomic_torch_save(obj: dict, path: str) -> None:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, _umask_mode(0o666))  # mkstemp creates 0600; a checkpoint gets the user's umask
+        os.chmod(tmp, umask_mode(0o666))  # mkstemp creates 0600; a checkpoint gets the user's umask
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -183,11 +184,6 @@ def _atomic_torch_save(obj: dict, path: str) -> None:
     finally:
         os.close(dir_fd)
 
-
-def _umask_mode(mode: int) -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mode & ~mask
 
 
 def latest_intact_checkpoint(folder: str | os.PathLike) -> tuple[str | None, list[tuple[str, str]]]:

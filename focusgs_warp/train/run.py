@@ -45,6 +45,11 @@ class RunConfig:
     data: DataConfig = field(default_factory=DataConfig)
     row: str = "focusgs"
 
+    def __post_init__(self) -> None:
+        from focusgs_warp.train.run_checks import check_run_config
+
+        check_run_config(self)
+
 
 def load_run_config(path: str, overrides=()) -> RunConfig:
     return load_yaml(RunConfig, path, overrides)

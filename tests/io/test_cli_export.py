@@ -2,21 +2,19 @@
 
 from __future__ import annotations
 
-import argparse
-
 import pytest
 import torch
 
-from focusgs_warp.io import cli_export, ply, usd
+from focusgs_warp.cli import main as cli_main
+from focusgs_warp.io import ply, usd
 from focusgs_warp.model.gaussians import Gaussians
 
 pytest.importorskip("pxr")
 
 
 def _run(*argv: str) -> int:
-    parser = argparse.ArgumentParser()
-    cli_export.add_arguments(parser)
-    return cli_export.main(parser.parse_args(list(argv)))
+    """``focusgs export ARGV`` through the CLI's one error path (a user error returns 2)."""
+    return cli_main(["export", *argv])
 
 
 def _gaussians(n: int, seed: int) -> Gaussians:

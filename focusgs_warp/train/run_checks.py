@@ -1,0 +1,29 @@
+"""Checks of a whole run config that no single section can make (they need two sections or the presets).
+
+Run at load time by ``RunConfig.__post_init__``, so a value that would only fail at the first forward
+pass (e.g. fewer camera embeddings than the dataset has cameras) fails with its dotted field path.
+"""
+
+from __future__ import annotations
+
+from focusgs_warp.config import ConfigError
+
+RIG_CAMERAS = {"synthetic": 6, "omniscene": 6}
+"""Input cameras per sample of each dataset kind (nuScenes' six-camera rig)."""
+
+
+def check_run_config(cfg) -> None:
+    """Raise :class:`ConfigError` naming the field when ``cfg`` (a ``RunConfig``) cannot train."""
+    from focusgs_warp.model.presets import ROWS
+
+    if cfg.row not in ROWS:
+        raise ConfigError(f"row: expected one of {', '.join(ROWS)}, got {cfg.row!r}")
+    cameras = RIG_CAMERAS.get(cfg.data.kind)
+    if cameras is not None and cfg.model.pixel.num_views < cameras:
+        raise ConfigError(f"model.pixel.num_views: expected >= {cameras} (data.kind {cfg.data.kind!r} has "
+                          f"{cameras} input cameras per sample), got {cfg.model.pixel.num_views}")
+    if cfg.data.resolution is not None and min(cfg.data.resolution) < 16:
+        raise ConfigError(f"data.resolution: expected [H, W] with H, W >= 16, got {list(cfg.data.resolution)}")
+
+
+__all__ = ["RIG_CAMERAS", "check_run_config"]
