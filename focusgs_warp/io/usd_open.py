@@ -7,7 +7,7 @@ import re
 
 from focusgs_warp.errors import UserError
 
-_QUOTED = re.compile(r"'(.*?)'\s*$", re.MULTILINE)
+_DETAIL = re.compile(r" in file \S+ : '(.*)'\s*$", re.DOTALL)
 _INTERNAL = re.compile(r"pxrInternal_v\d+_\d+(_\d+)?__pxrReserved__::")
 
 
@@ -17,9 +17,10 @@ class UsdReadError(UserError):
 
 def pxr_message(exc: BaseException) -> str:
     """The first message of a ``pxr.Tf.ErrorException``, without the C++ function and source-file names."""
-    found = _QUOTED.findall(str(exc))
-    text = found[0] if found else " ".join(str(exc).split())
-    return _INTERNAL.sub("", text).strip()[:300]
+    chunks = [c for c in str(exc).split("Error in ") if c.strip()]
+    details = [m.group(1) for m in (_DETAIL.search(c) for c in chunks) if m]
+    text = details[0] if details else str(exc)
+    return " ".join(_INTERNAL.sub("", text).split())[:300]
 
 
 def open_stage(path, *, what: str = "path"):
