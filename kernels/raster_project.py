@@ -6,7 +6,9 @@ pixel-space ``Ks``, camera-z depth, ``eps2d`` px^2 added to the 2D covariance, x
 1.3x the half field of view inside the Jacobian only.
 
 A pair is culled (``extents = 0``) when its depth is outside ``[near, far]``, its 2D covariance is not
-positive definite, or its opacity is below 1/255. The extent is opacity-aware and exact for the
+positive definite, or its opacity is below 1/255; and when its inputs are undefined (a non-finite
+value, a zero quaternion, a negative scale, fx or fy <= 0, a singular view rotation), so that bad
+values never reach the binning (a NaN centre would otherwise cover every tile) and get zero gradients. The extent is opacity-aware and exact for the
 alpha >= 1/255 cut-off used by compositing: ``k = sqrt(2 ln(255 o))`` standard deviations per axis.
 """
 
@@ -123,22 +125,39 @@ def _build(scalar):
         p = W * means[n] + vec3(vm[0, 3], vm[1, 3], vm[2, 3])
         depths[pair] = p[2]
         o = opacities[n]
-        if p[2] < near or p[2] > far or o < scalar(ALPHA_MIN):
+        # NaN fails every comparison, so "not (o >= min)" also culls a NaN opacity
+        if not (p[2] >= near and p[2] <= far and o >= scalar(ALPHA_MIN)) or not wp.isfinite(p):
             return
-        q = wp.normalize(quats[n])
-        M = quat_to_rotmat(q) * wp.diag(scales[n])
-        cov_c = W * (M * wp.transpose(M)) * wp.transpose(W)
+        qraw = quats[n]
+        s3 = scales[n]
         K = Ks[v]
+        # undefined inputs are culled, not rendered: zero / non-finite quaternion, negative or non-finite
+        # scale, fx or fy <= 0, a singular view rotation (the validating path rejects them instead)
+        if not (wp.dot(qraw, qraw) > scalar(0.0)) or not wp.isfinite(qraw) or not wp.isfinite(s3):
+            return
+        if not (s3[0] >= scalar(0.0) and s3[1] >= scalar(0.0) and s3[2] >= scalar(0.0)):
+            return
+        if not (K[0, 0] > scalar(0.0) and K[1, 1] > scalar(0.0)) or not wp.isfinite(K):
+            return
+        if not (wp.abs(wp.determinant(W)) > scalar(1.0e-12)):
+            return
+        q = wp.normalize(qraw)
+        M = quat_to_rotmat(q) * wp.diag(s3)
+        cov_c = W * (M * wp.transpose(M)) * wp.transpose(W)
         J = jacobian(K, p, clip_limits(K, width, height))
         cov = J * cov_c * wp.transpose(J) + mat22(eps2d, scalar(0.0), scalar(0.0), eps2d)
         det = cov[0, 0] * cov[1, 1] - cov[0, 1] * cov[1, 0]
-        if det <= scalar(0.0):
+        if not (det > scalar(0.0)):
             return
         rz = scalar(1.0) / p[2]
-        means2d[pair] = vec2(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
-        conics[pair] = vec3(cov[1, 1] / det, -cov[0, 1] / det, cov[0, 0] / det)
+        m2 = vec2(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
         k = wp.sqrt(scalar(2.0) * wp.log(scalar(255.0) * o))
-        extents[pair] = vec2(k * wp.sqrt(cov[0, 0]), k * wp.sqrt(cov[1, 1]))
+        e2 = vec2(k * wp.sqrt(cov[0, 0]), k * wp.sqrt(cov[1, 1]))
+        if not (wp.isfinite(m2) and wp.isfinite(e2)):
+            return
+        means2d[pair] = m2
+        conics[pair] = vec3(cov[1, 1] / det, -cov[0, 1] / det, cov[0, 0] / det)
+        extents[pair] = e2
 
     @wp.kernel
     def raster_project_bwd(

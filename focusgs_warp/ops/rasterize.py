@@ -72,8 +72,8 @@ def rasterize(
     Args:
         means: world centres [m], [N, 3].
         quats: rotations (w, x, y, z), any norm > 0 (normalised inside), [N, 4].
-        scales: linear per-axis std-devs [m], [N, 3].
-        opacities: post-sigmoid opacities in (0, 1), [N].
+        scales: linear per-axis std-devs >= 0 [m], [N, 3].
+        opacities: post-sigmoid opacities in [0, 1], [N].
         colors: post-activation RGB, [N, 3].
         viewmats: world-to-camera (OpenCV), [V, 4, 4].
         Ks: pinhole intrinsics in pixels, [V, 3, 3].
@@ -84,7 +84,11 @@ def rasterize(
         gaussian_ranges: render R Gaussian subsets ``[start, end)`` of the same arrays in one call
             (e.g. ``[(0, N), (N_base, N)]`` for G_base U G_comp and G_comp alone); projection is shared
             and no concatenation copies are made. Outputs gain a leading R axis.
-        check_finite: reject NaN/inf inputs with a ValueError (one device sync on CUDA).
+        check_finite: validate the values (one device sync on CUDA): reject NaN/inf anywhere, zero
+            quaternions, opacities outside [0, 1], negative scales, fx or fy <= 0 and singular view
+            rotations with a ValueError naming the argument. With ``check_finite=False`` (the model's
+            fast path, no sync) such Gaussians / views are culled instead (no contribution, zero
+            gradients); opacities above 1 are used as given (alpha stays capped at 0.99).
 
     Returns:
         RasterOutput.
@@ -151,12 +155,38 @@ def _validate(means, quats, scales, opacities, colors, viewmats, Ks, check_finit
     if dims["V"] == 0:
         raise ValueError("viewmats: expected at least one view, got V=0")
     if check_finite:
-        # one reduction and one host read for all inputs (a single sync on CUDA)
-        finite = torch.stack([torch.isfinite(t).all() for t in args.values()]).tolist()
-        for name, ok in zip(args, finite):
-            if not ok:
-                raise ValueError(f"{name}: contains NaN or inf values")
+        _check_values(args)
     return dims
+
+
+_DOMAIN = {
+    "quats": "a zero quaternion (expected a non-zero norm)",
+    "opacities": "values outside [0, 1] (expected post-sigmoid opacities)",
+    "scales": "negative values (expected linear std-devs >= 0)",
+    "Ks": "fx or fy <= 0 (expected pinhole intrinsics in pixels)",
+    "viewmats": "a singular rotation block (expected an invertible world-to-camera transform)",
+}
+
+
+def _check_values(args: dict) -> None:
+    """NaN/inf anywhere, then the domain of each input; one reduction and one host read (a single sync on CUDA)."""
+    t = args
+    rot = t["viewmats"][:, :3, :3]
+    det = (rot[:, 0] * torch.linalg.cross(rot[:, 1], rot[:, 2])).sum(-1)
+    checks = [torch.isfinite(x).all() for x in t.values()] + [
+        (t["quats"].square().sum(-1) > 0).all(),
+        ((t["opacities"] >= 0) & (t["opacities"] <= 1)).all(),
+        (t["scales"] >= 0).all(),
+        ((t["Ks"][:, 0, 0] > 0) & (t["Ks"][:, 1, 1] > 0)).all(),
+        (det.abs() > 1e-12).all(),
+    ]
+    ok = torch.stack(checks).tolist()
+    for name, good in zip(t, ok):
+        if not good:
+            raise ValueError(f"{name}: contains NaN or inf values")
+    for name, good in zip(_DOMAIN, ok[len(t):]):
+        if not good:
+            raise ValueError(f"{name}: contains {_DOMAIN[name]}")
 
 
 def _far_plane(far_plane, near: float) -> float:
