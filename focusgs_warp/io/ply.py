@@ -34,6 +34,13 @@ _PLY_TYPES = {
 _SH_REST_COUNTS = {0: 0, 9: 1, 24: 2, 45: 3}
 
 
+OPACITY_EPS = 1e-6
+"""Imported opacities below OPACITY_EPS / 2 or above 1 - OPACITY_EPS / 2 (logits beyond about +-14.5) are
+clamped to OPACITY_EPS / 1 - OPACITY_EPS with a warning: both stay strictly inside (0, 1) in float32, so a
+PLY -> USD -> PLY round trip can store their logits again (and does not clamp a second time)."""
+OPACITY_LOGIT_MAX = float(np.log((1.0 - 0.5 * OPACITY_EPS) / (0.5 * OPACITY_EPS)))
+
+
 def inria_dtype(sh_rest: int = 0) -> np.dtype:
     """The structured little-endian float32 dtype of one INRIA vertex with ``sh_rest`` f_rest values."""
     names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
@@ -172,8 +179,8 @@ def read_inria(path) -> np.ndarray:
 def import_ply(path) -> Gaussians:
     """Read an INRIA 3DGS PLY file as Gaussians (float32, CPU); quaternions are normalised.
 
-    Opacity = sigmoid(logit), scales = exp(log scale), colour = clamp(0.5 + C0 f_dc, 0, 1) (the
-    viewers' rule). ``f_rest_*`` bands (degree 1..3) are not kept: a warning says so.
+    Opacity = sigmoid(logit) clamped into [OPACITY_EPS, 1 - OPACITY_EPS] (a warning counts the clamped
+    rows), scales = exp(log scale), colour = clamp(0.5 + C0 f_dc, 0, 1) (the viewers' rule). ``f_rest_*`` bands (degree 1..3) are not kept: a warning says so.
     """
     rows = read_inria(path)
     missing = [n for n in _REQUIRED if n not in rows.dtype.names]
@@ -196,9 +203,18 @@ def import_ply(path) -> Gaussians:
     if (norm < 1e-12).any():
         raise ValueError(f"path: {os.fspath(path)!r} has zero-norm quaternions at rows "
                          f"{np.flatnonzero(norm[:, 0] < 1e-12)[:5].tolist()}")
+    opacities = 0.5 * (1.0 + np.tanh(0.5 * logits))
+    # half the bound: values at the bound after a float32 round trip are not clamped (or warned about) again
+    outside = (opacities < 0.5 * OPACITY_EPS) | (opacities > 1.0 - 0.5 * OPACITY_EPS)
+    if outside.any():  # e.g. logits of +-100: sigmoid rounds to exactly 0 or 1, which no PLY can store again
+        warnings.warn(f"{os.fspath(path)}: {int(outside.sum())} opacity logit(s) beyond +-{OPACITY_LOGIT_MAX:.1f} "
+                      f"(first at rows {np.flatnonzero(outside)[:5].tolist()}) clamped to opacities in "
+                      f"[{OPACITY_EPS:g}, 1 - {OPACITY_EPS:g}], so the Gaussians can be written to PLY again",
+                      stacklevel=2)
+        opacities = np.clip(opacities, OPACITY_EPS, 1.0 - OPACITY_EPS)
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
     return Gaussians(means=t(means), quats=t(quats / norm), scales=t(np.exp(log_scales)),
-                     opacities=t(0.5 * (1.0 + np.tanh(0.5 * logits))), colors=t(np.clip(0.5 + SH_C0 * dc, 0.0, 1.0)))
+                     opacities=t(opacities), colors=t(np.clip(0.5 + SH_C0 * dc, 0.0, 1.0)))
 
 
 __all__ = ["export_ply", "gaussians_to_inria", "import_ply", "inria_dtype", "read_inria"]

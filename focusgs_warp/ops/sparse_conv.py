@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from focusgs_warp.checks import check_finite_float, check_tensor
+from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
 from focusgs_warp.runtime import init, stream_scope
 
 _FLOATS = (torch.float32, torch.float64)
@@ -300,8 +300,13 @@ def _check_geometry(geometry) -> VoxelGeometry:
 
 def _check_conv_args(geometry, features, weight, bias, *, rows: str, count: int) -> int:
     dims: dict[str, int] = {}
-    check_tensor(rows, features, (count, "C_in"), dims=dims, dtype=_FLOATS, device=geometry.device)
+    check_tensor(rows, features, (count, "C"), dtype=_FLOATS, device=geometry.device)
     check_tensor("weight", weight, ("K^3", "C_in", "C_out"), dims=dims, dtype=features.dtype, device=geometry.device)
+    if features.shape[1] != dims["C_in"]:  # the features are the usual culprit: name them, not the weight
+        raise ValueError(f"{rows}: expected shape [{count}, C_in] with C_in={dims['C_in']} (the weight's input "
+                         f"channels), got {list(features.shape)}")
+    if dims["C_in"] == 0 or dims["C_out"] == 0:
+        raise ValueError(f"weight: expected C_in, C_out >= 1, got shape {list(weight.shape)}")
     kk = weight.shape[0]
     k = round(kk ** (1.0 / 3.0))
     if k ** 3 != kk or k % 2 == 0:
@@ -366,7 +371,8 @@ class SparseConv3d(nn.Module):
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, *, voxel_size: float,
                  bias: bool = True, origin: Sequence[float] | None = None, device=None, dtype=None):
         super().__init__()
-        self.in_channels, self.out_channels = in_channels, out_channels
+        self.in_channels = check_positive_int("in_channels", in_channels)
+        self.out_channels = check_positive_int("out_channels", out_channels)
         self.kernel_size = _check_kernel_size(kernel_size)
         self.voxel_size = check_finite_float("voxel_size", voxel_size, minimum=0.0, strict=True)
         self.origin = _check_origin(origin)
@@ -389,6 +395,9 @@ class SparseConv3d(nn.Module):
                 nn.init.uniform_(self.bias, -bound, bound)
 
     def forward(self, geometry: VoxelGeometry | torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        if isinstance(features, torch.Tensor) and (features.dim() != 2 or features.shape[1] != self.in_channels):
+            raise ValueError(f"features: expected shape [Q, {self.in_channels}] (this layer's in_channels), "
+                             f"got {list(features.shape)}")
         if isinstance(geometry, torch.Tensor):
             geometry = build_voxel_geometry(geometry, voxel_size=self.voxel_size, origin=self.origin,
                                             kernel_sizes=(self.kernel_size,))

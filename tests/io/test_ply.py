@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -170,3 +171,27 @@ def test_empty(tmp_path):
     empty = _gaussians(0)
     got = ply.import_ply(ply.export_ply(empty, tmp_path / "e.ply"))
     assert got.count == 0 and len(plyfile.PlyData.read(str(tmp_path / "e.ply"))["vertex"]) == 0
+
+
+def test_saturated_logits_are_clamped_on_import_and_round_trip_through_usd(tmp_path):
+    """Logits +-100 import as opacities in [eps, 1 - eps] (a warning), so PLY -> USD -> PLY -> import works."""
+    from focusgs_warp.io import usd
+
+    pytest.importorskip("pxr")
+    rows = ply.gaussians_to_inria(_gaussians(3))
+    rows["opacity"] = [100.0, -100.0, 0.0]
+    src = tmp_path / "saturated.ply"
+    with open(src, "wb") as f:
+        f.write(ply._ply_header(rows.dtype, len(rows)))
+        f.write(rows.tobytes())
+    with pytest.warns(UserWarning, match=r"2 opacity logit\(s\) beyond .* rows \[0, 1\]"):
+        g = ply.import_ply(src)
+    assert 0.0 < float(g.opacities.min()) and float(g.opacities.max()) < 1.0
+    assert g.opacities[2] == pytest.approx(0.5)
+    usd.export_gaussians({"G": g}, str(tmp_path / "g.usda"))
+    back = next(iter(usd.import_gaussians(str(tmp_path / "g.usda")).values()))
+    ply.export_ply(back, tmp_path / "again.ply")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # within the bounds now: no second clamp, no warning
+        again = ply.import_ply(tmp_path / "again.ply")
+    torch.testing.assert_close(again.opacities, g.opacities, rtol=1e-5, atol=1e-7)

@@ -296,3 +296,19 @@ def test_layer_under_autocast_computes_in_its_weight_dtype():
     assert feats.grad is not None and feats.grad.dtype == torch.bfloat16
     with pytest.raises(TypeError, match="features"):
         layer(geom, feats)
+
+
+def test_layer_names_features_for_a_channel_mismatch_and_rejects_zero_channels(device):
+    """A layer built for C_in=4 fed 5 channels blames ``features`` (not its weight); 0 channels fail at build."""
+    layer = SparseConv3d(4, 2, 3, voxel_size=0.5, device=device)
+    pos = torch.rand(20, 3, device=device) * 3
+    with pytest.raises(ValueError, match=r"^features: expected shape \[Q, 4\] \(this layer's in_channels\), got \[20, 5\]"):
+        layer(pos, torch.randn(20, 5, device=device))
+    geom = build_voxel_geometry(pos, voxel_size=0.5)
+    with pytest.raises(ValueError, match=r"^features: expected shape \[20, C_in\] with C_in=4"):
+        sparse_conv3d(geom, torch.randn(20, 5, device=device), layer.weight.detach())
+    for c_in, c_out in ((0, 2), (4, 0)):
+        with pytest.raises(ValueError, match="in_channels" if c_in == 0 else "out_channels"):
+            SparseConv3d(c_in, c_out, 3, voxel_size=0.5)
+    with pytest.raises(ValueError, match=r"weight: expected C_in, C_out >= 1"):
+        sparse_conv3d(geom, torch.randn(20, 0, device=device), torch.randn(27, 0, 2, device=device))
