@@ -64,6 +64,8 @@ def user_error_message(exc: BaseException) -> str | None:
         return str(exc)  # raised by this package with a message that already names the file
     if isinstance(exc, OSError) and exc.errno in _USER_ERRNOS:
         where = exc.filename if exc.filename is not None else None
+        if where is not None and os.path.basename(os.fspath(where)).startswith(".tmp-"):
+            where = os.path.dirname(os.fspath(where))  # a temp file of an atomic write: name its folder
         reason = (exc.strerror or str(exc)).strip()
         if exc.errno == errno.ENOSPC:
             reason = "no space left on device"

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 
+from focusgs_warp.cli_types import count
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seed", type=int, required=True, help="scene seed (int >= 0); same seed -> same file")
+    parser.add_argument("--seed", type=count(0), required=True, help="scene seed (int >= 0); same seed -> same file")
     parser.add_argument("--out", required=True, help="output stage (.usda, .usdc or .usd)")
 
 

@@ -78,11 +78,11 @@ def open_dataset(cfg: DataConfig, split: str):
 
 def model_from_checkpoint(path: str, *, device="cpu") -> tuple[FocusGS, RunConfig, dict]:
     """Rebuild the model of a ``focusgs train`` checkpoint and load its weights."""
-    from focusgs_warp.train.checkpoint import read_checkpoint
+    from focusgs_warp.train.checkpoint import CheckpointError, read_checkpoint
 
     ckpt = read_checkpoint(path, map_location="cpu")
     if not ckpt.get("config"):
-        raise ValueError(f"{path}: checkpoint has no run config (was it written by `focusgs train`?)")
+        raise CheckpointError(f"{path}: checkpoint has no run config (was it written by `focusgs train`?)")
     cfg = run_config_from_dict(ckpt["config"])
     model = FocusGS(cfg.model)
     model.load_state_dict(ckpt["model"])
