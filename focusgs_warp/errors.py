@@ -37,12 +37,12 @@ def writing(path):
         if exc.filename is None and exc.errno is not None:
             raise OSError(exc.errno, os.strerror(exc.errno), os.fspath(path)) from exc
         raise
-    except RuntimeError as exc:  # torch.save reports a failed write as a RuntimeError
-        if "write" in str(exc).lower() or "file" in str(exc).lower():
-            code = _disk_errno(os.fspath(path))
-            if code is not None:
-                raise OSError(code, os.strerror(code), os.fspath(path)) from exc
-        raise
+    except RuntimeError as exc:  # torch.save reports a failed write as a RuntimeError ("unexpected pos ...")
+        cause = exc.__cause__ or exc.__context__
+        code = cause.errno if isinstance(cause, OSError) and cause.errno else _disk_errno(os.fspath(path))
+        if code is None:
+            raise
+        raise OSError(code, os.strerror(code), os.fspath(path)) from exc
 
 
 def _disk_errno(path: str) -> int | None:

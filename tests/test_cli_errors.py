@@ -151,3 +151,21 @@ def test_eval_json_follows_the_umask(tmp_path, checkpoint):
         os.umask(old)
     assert os.stat(tmp_path / "eval.json").st_mode & 0o777 == 0o644
     assert os.stat(tmp_path / "eval.md").st_mode & 0o777 == 0o644
+
+
+@pytest.mark.skipif(not _unshare_available(), reason="needs unshare -rm (user + mount namespaces) to mount a tmpfs")
+def test_checkpoint_on_a_full_file_system_names_the_path(tmp_path):
+    """Real fault: torch.save into a 64 KiB tmpfs fails as a RuntimeError ('unexpected pos'); it comes out as
+    'PATH: no space left on device' and leaves no temp file."""
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    script = ("import os, torch; from focusgs_warp.train.checkpoint import save_checkpoint; "
+              "from focusgs_warp.errors import user_error_message\n"
+              "try:\n"
+              f"    save_checkpoint('{mnt}/ck/step_00000001.pt', model=torch.nn.Linear(200, 200), step=1)\n"
+              "except Exception as e:\n"
+              f"    print(user_error_message(e)); print(os.listdir('{mnt}/ck'))\n")
+    cmd = f"mount -t tmpfs -o size=64k tmpfs {mnt} && exec {sys.executable} -c \"$SCRIPT\""
+    proc = subprocess.run(["unshare", "-rm", "sh", "-c", cmd], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "OMP_NUM_THREADS": "1", "SCRIPT": script})
+    assert proc.stdout.splitlines() == [f"{mnt}/ck/step_00000001.pt: no space left on device", "[]"], proc.stderr

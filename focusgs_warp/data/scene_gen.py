@@ -374,7 +374,7 @@ def generate_scene(seed: int, out_path: str | os.PathLike) -> str:
     out_path = os.fspath(out_path)
     ext = os.path.splitext(out_path)[1]
     if ext not in (".usda", ".usdc", ".usd"):
-        raise DataError(f"--out: expected a .usda, .usdc or .usd file name, got {out_path!r}")
+        raise DataError(f"out_path (--out): expected a .usda, .usdc or .usd file name, got {out_path!r}")
     stage = build_stage(seed)
     folder = os.path.dirname(os.path.abspath(out_path))
     os.makedirs(folder, exist_ok=True)
