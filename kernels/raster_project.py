@@ -139,7 +139,7 @@ def _build(scalar):
             return
         if not (K[0, 0] > scalar(0.0) and K[1, 1] > scalar(0.0)) or not wp.isfinite(K):
             return
-        if not (wp.abs(wp.determinant(W)) > scalar(1.0e-12)):
+        if not (wp.abs(wp.determinant(W)) > scalar(1.0e-6)):
             return
         q = wp.normalize(qraw)
         M = quat_to_rotmat(q) * wp.diag(s3)

@@ -178,7 +178,7 @@ def _check_values(args: dict) -> None:
         ((t["opacities"] >= 0) & (t["opacities"] <= 1)).all(),
         (t["scales"] >= 0).all(),
         ((t["Ks"][:, 0, 0] > 0) & (t["Ks"][:, 1, 1] > 0)).all(),
-        (det.abs() > 1e-12).all(),
+        (det.abs() > 1e-6).all(),  # a rotation has |det| = 1
     ]
     ok = torch.stack(checks).tolist()
     for name, good in zip(t, ok):

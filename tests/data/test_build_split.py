@@ -19,12 +19,13 @@ ARGS = dict(resolution=(16, 24), samples_per_scene=1, spp=1, progress=False)
 
 
 def _snapshot(folder) -> dict:
-    """path -> bytes of every file under ``folder``."""
+    """path -> (bytes, inode) of every file and folder under ``folder``: a rewrite with equal bytes shows too."""
     out = {}
-    for base, _, files in os.walk(folder):
-        for name in files:
+    for base, dirs, files in os.walk(folder):
+        for name in files + dirs:
             path = os.path.join(base, name)
-            out[os.path.relpath(path, folder)] = open(path, "rb").read()
+            data = open(path, "rb").read() if name in files else None
+            out[os.path.relpath(path, folder)] = (data, os.stat(path).st_ino)
     return out
 
 

@@ -19,7 +19,7 @@ BAD_GAUSSIAN = {
 BAD_VIEW = {
     "fx_zero": ("Ks", lambda t: t.__setitem__((1, 0, 0), 0.0), "Ks: contains fx or fy <= 0"),
     "fy_negative": ("Ks", lambda t: t.__setitem__((1, 1, 1), -5.0), "Ks: contains fx or fy <= 0"),
-    "singular_viewmat": ("viewmats", lambda t: t.__setitem__((1, 2), 0.0), "viewmats: contains a singular rotation"),
+    "singular_viewmat": ("viewmats", lambda t: t[1, 0, :3].copy_(t[1, 2, :3]), "viewmats: contains a singular rotation"),
     "nan_K": ("Ks", lambda t: t.__setitem__((1, 0, 2), float("nan")), "Ks: contains NaN or inf"),
 }
 
