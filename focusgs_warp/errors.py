@@ -63,15 +63,16 @@ def user_error_message(exc: BaseException) -> str | None:
                         FileExistsError)) and exc.errno is None:
         return str(exc)  # raised by this package with a message that already names the file
     if isinstance(exc, OSError) and exc.errno in _USER_ERRNOS:
-        where = exc.filename if exc.filename is not None else None
+        where, target = exc.filename, getattr(exc, "filename2", None)
         if where is not None and os.path.basename(os.fspath(where)).startswith(".tmp-"):
-            where = os.path.dirname(os.fspath(where))  # a temp file of an atomic write: name its folder
+            # a temp file of an atomic write: name the file it was for, else its folder
+            where, target = (target, None) if target is not None else (os.path.dirname(os.fspath(where)), None)
         reason = (exc.strerror or str(exc)).strip()
         if exc.errno == errno.ENOSPC:
             reason = "no space left on device"
         if where is None:
             return reason
-        extra = f" -> {exc.filename2}" if getattr(exc, "filename2", None) else ""
+        extra = f" -> {target}" if target is not None else ""
         return f"{where}{extra}: {reason[0].lower() + reason[1:] if reason else reason}"
     return None
 

@@ -32,6 +32,7 @@ import json
 import os
 import shutil
 import tempfile
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -206,6 +207,11 @@ def build_dataset(scenes, out_dir, *, split: str, resolution: str = "224x400", s
         _placements(os.path.splitext(os.path.basename(scene))[0], read_ego_path(stage), 0, samples_per_scene, seed)
     created_root = not os.path.isdir(os.fspath(out_dir))
     os.makedirs(os.fspath(out_dir), exist_ok=True)
+    for name in sorted(os.listdir(os.fspath(out_dir))):  # the staging folder of a killed build of this split
+        if name.startswith(f".tmp-build-{split}-"):
+            warnings.warn(f"removing {os.path.join(os.fspath(out_dir), name)} (left by an interrupted build)",
+                          stacklevel=2)
+            shutil.rmtree(os.path.join(os.fspath(out_dir), name), ignore_errors=True)
     staging = tempfile.mkdtemp(prefix=f".tmp-build-{split}-", dir=os.fspath(out_dir))
     try:
         bar = tqdm(total=len(stages) * samples_per_scene, desc=f"data build {split}", unit="sample",

@@ -105,3 +105,12 @@ def test_bad_argument_creates_no_folder(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "bad.usda" in err and "not a readable USD file" in err and "pxrInternal" not in err
     assert not out.exists()
+
+
+def test_staging_folder_of_a_killed_build_is_removed(one_scene, tmp_path):
+    root = tmp_path / "d"
+    shutil.copytree(one_scene, root)
+    (root / ".tmp-build-train-abc123" / "street_0002_s000").mkdir(parents=True)
+    with pytest.warns(UserWarning, match=r"\.tmp-build-train-abc123 \(left by an interrupted build\)"):
+        build_dataset([SCENE2], root, split="train", **ARGS)
+    assert sorted(os.listdir(root)) == ["train"]
