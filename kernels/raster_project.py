@@ -8,8 +8,8 @@ pixel-space ``Ks``, camera-z depth, ``eps2d`` px^2 added to the 2D covariance, x
 A pair is culled (``extents = 0``) when its depth is outside ``[near, far]``, its 2D covariance is not
 positive definite, or its opacity is below 1/255; and when its inputs are undefined (a non-finite
 value, a zero quaternion, a negative scale, fx or fy <= 0, a singular view rotation), so that bad
-values never reach the binning (a NaN centre would otherwise cover every tile) and get zero gradients. The extent is opacity-aware and exact for the
-alpha >= 1/255 cut-off used by compositing: ``k = sqrt(2 ln(255 o))`` standard deviations per axis.
+values never reach the binning (a NaN centre would otherwise cover every tile) and get zero gradients.
+The extent is opacity-aware and exact for the alpha >= 1/255 cut-off used by compositing: ``k = sqrt(2 ln(255 o))`` standard deviations per axis.
 """
 
 from types import SimpleNamespace

@@ -19,9 +19,11 @@ DEFAULT_ROWS = "pixel_baseline,depth_init,focusgs,omni_like"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None, help="cpu or cuda[:i] (default: cuda if available)")
-    parser.add_argument("--rows", default=DEFAULT_ROWS, type=cli_types.rows, help="comma-separated rows of focusgs_warp.model.presets")
+    parser.add_argument("--rows", default=DEFAULT_ROWS, type=cli_types.rows,
+                        help="comma-separated rows of focusgs_warp.model.presets")
     parser.add_argument("--scale", choices=("paper", "cpu"), default=None, help="preset scale (default: paper on CUDA, cpu on CPU)")
-    parser.add_argument("--resolution", default=None, type=cli_types.size_hw, help="HxW (default 224x400 for paper, 112x200 for cpu)")
+    parser.add_argument("--resolution", default=None, type=cli_types.size_hw,
+                        help="HxW (default 224x400 for paper, 112x200 for cpu)")
     parser.add_argument("--repeats", type=int, default=None, help="timed runs per row (default 10 GPU, 2 CPU)")
     parser.add_argument("--out", default="bench_results/model.json", help="JSON output path")
 

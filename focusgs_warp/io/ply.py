@@ -180,7 +180,8 @@ def import_ply(path) -> Gaussians:
     """Read an INRIA 3DGS PLY file as Gaussians (float32, CPU); quaternions are normalised.
 
     Opacity = sigmoid(logit) clamped into [OPACITY_EPS, 1 - OPACITY_EPS] (a warning counts the clamped
-    rows), scales = exp(log scale), colour = clamp(0.5 + C0 f_dc, 0, 1) (the viewers' rule). ``f_rest_*`` bands (degree 1..3) are not kept: a warning says so.
+    rows), scales = exp(log scale), colour = clamp(0.5 + C0 f_dc, 0, 1) (the viewers' rule).
+    ``f_rest_*`` bands (degree 1..3) are not kept: a warning says so.
     """
     rows = read_inria(path)
     missing = [n for n in _REQUIRED if n not in rows.dtype.names]

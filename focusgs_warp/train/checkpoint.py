@@ -152,7 +152,8 @@ def remove_temp_files(folder: str | os.PathLike) -> list[str]:
     folder = os.fspath(folder)
     if not os.path.isdir(folder):
         return []
-    doomed = [os.path.join(folder, n) for n in sorted(os.listdir(folder)) if n.startswith(".tmp-") and n.endswith(".pt")]
+    doomed = [os.path.join(folder, n) for n in sorted(os.listdir(folder))
+              if n.startswith(".tmp-") and n.endswith(".pt")]
     for path in doomed:
         os.remove(path)
     return doomed

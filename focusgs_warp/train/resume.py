@@ -18,9 +18,12 @@ Per field of the run config (``config_dict``, the YAML tree) and of :class:`Trai
 
 from __future__ import annotations
 
+import os
+import warnings
 from collections.abc import Mapping
 
 from focusgs_warp.errors import UserError
+from focusgs_warp.train.checkpoint import latest_intact_checkpoint
 from focusgs_warp.train.schedule import WarmupCosine
 
 TRAINER_FREE = frozenset({"max_steps", "log_every", "preview_every", "checkpoint_every", "keep_checkpoints",
@@ -83,6 +86,20 @@ def check_resume_config(path: str, changes: list[tuple[str, object, object]]) ->
             f"mid-run: {listing}. Undo these changes, or start a new run in another trainer.out_dir")
 
 
+def checkpoint_to_resume(checkpoint_dir: str, resume) -> str:
+    """``resume=True``: the newest checkpoint of ``checkpoint_dir`` that reads completely (newer, unreadable
+    ones are skipped with a warning naming each and why); otherwise ``resume`` is the path to use."""
+    if resume is not True:
+        return os.fspath(resume)
+    path, skipped = latest_intact_checkpoint(checkpoint_dir)
+    for bad, why in skipped:
+        warnings.warn(f"resume: skipped {bad} ({why}); falling back to an older checkpoint", stacklevel=4)
+    if path is None:
+        raise FileNotFoundError(f"resume: no readable checkpoint in {checkpoint_dir}"
+                                + (f" ({len(skipped)} unreadable)" if skipped else ""))
+    return path
+
+
 def schedule_to_dict(schedule: WarmupCosine) -> dict:
     return {"warmup_steps": schedule.warmup_steps, "total_steps": schedule.total_steps,
             "min_lr_ratio": schedule.min_lr_ratio, "anchor": list(schedule.anchor) if schedule.anchor else None}
@@ -106,5 +123,5 @@ def resumed_schedule(saved: Mapping | None, saved_trainer: Mapping | None, step:
     return old if old.total_steps == current.total_steps else old.replanned(step, current.total_steps)
 
 
-__all__ = ["RUN_FREE", "TRAINER_FREE", "ResumeConfigError", "check_resume_config", "flatten", "refused_changes",
-           "resumed_schedule", "schedule_to_dict"]
+__all__ = ["RUN_FREE", "TRAINER_FREE", "ResumeConfigError", "check_resume_config", "checkpoint_to_resume", "flatten",
+           "refused_changes", "resumed_schedule", "schedule_to_dict"]

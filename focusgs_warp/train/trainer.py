@@ -16,7 +16,7 @@ restarts, not continues, mid-epoch.
 
 Stopping: SIGTERM or a first Ctrl-C (SIGINT) asks the loop to stop after the current step; every rank
 agrees on the stop step, a checkpoint is written and :meth:`Trainer.fit` returns with
-``interrupted=True``. A second Ctrl-C, or a KeyboardInterrupt raised anywhere in the step (e.g. from
+``interrupted=True`` and the signal in ``stop_signal`` (``focusgs train`` then exits 143 / 130). A second Ctrl-C, or a KeyboardInterrupt raised anywhere in the step (e.g. from
 ``loss_fn``), writes a checkpoint of the last completed step (rank 0, if the optimiser update was not
 under way) and re-raises.
 """
@@ -45,9 +45,8 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from focusgs_warp.train import distributed as du
 from focusgs_warp.errors import UserError
 from focusgs_warp.train import resume as resume_policy
-from focusgs_warp.train.checkpoint import (capture_rng_state, checkpoint_path, latest_checkpoint,
-                                           latest_intact_checkpoint, load_checkpoint, read_checkpoint,
-                                           remove_temp_files, save_checkpoint)
+from focusgs_warp.train.checkpoint import (capture_rng_state, checkpoint_path, latest_checkpoint, load_checkpoint,
+                                           read_checkpoint, remove_temp_files, save_checkpoint)
 from focusgs_warp.train.logging import TrainLogger
 from focusgs_warp.train.schedule import WarmupCosine, param_groups
 
@@ -460,15 +459,7 @@ class Trainer:
         log.warning("interrupted: saved %s (step %d)", path, self.step)
 
     def _resume(self, resume: bool | str | os.PathLike) -> None:
-        if resume is True:
-            path, skipped = latest_intact_checkpoint(self.checkpoint_dir)
-            for bad, why in skipped:
-                warnings.warn(f"resume: skipped {bad} ({why}); falling back to an older checkpoint", stacklevel=3)
-            if path is None:
-                raise FileNotFoundError(f"resume: no readable checkpoint in {self.checkpoint_dir}"
-                                        + (f" ({len(skipped)} unreadable)" if skipped else ""))
-        else:
-            path = os.fspath(resume)
+        path = resume_policy.checkpoint_to_resume(self.checkpoint_dir, resume)
         saved = read_checkpoint(path)
         extra = saved.get("extra") or {}
         changes = resume_policy.refused_changes(extra.get("trainer"), dataclasses.asdict(self.cfg),
