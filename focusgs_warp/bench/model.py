@@ -23,21 +23,25 @@ import statistics
 import time
 from collections import defaultdict
 
+from focusgs_warp import cli_types
+
 DEFAULT_ROWS = "pixel_baseline,depth_init,focusgs,omni_like"
 STAGES = ("backbone", "pixel", "queries", "completion", "volume", "render")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None, help="cpu or cuda[:i] (default: cuda if available)")
-    parser.add_argument("--rows", default=DEFAULT_ROWS, help="comma-separated rows of focusgs_warp.model.presets")
-    parser.add_argument("--scale", choices=("paper", "cpu", "tiny"), default=None,
+    parser.add_argument("--rows", default=DEFAULT_ROWS, type=cli_types.rows,
+                        help="comma-separated rows of focusgs_warp.model.presets")
+    parser.add_argument("--scale", choices=("paper", "gpu", "cpu", "tiny"), default=None,
                         help="preset scale (default: paper on CUDA, cpu on CPU)")
-    parser.add_argument("--resolution", default=None, help="HxW (default 224x400 for paper, 112x200 for cpu)")
+    parser.add_argument("--resolution", default=None, type=cli_types.size_hw,
+                        help="HxW (default 224x400 for paper, 112x200 for gpu and cpu, 56x100 for tiny)")
     parser.add_argument("--precision", default=None, help="comma-separated fp32,bf16 (default: both on CUDA, fp32 on CPU)")
-    parser.add_argument("--repeats", type=int, default=None, help="timed runs per row (default 10 GPU, 2 CPU)")
-    parser.add_argument("--warmup", type=int, default=2, help="untimed runs first (compiles, allocator)")
+    parser.add_argument("--repeats", type=cli_types.count(1), default=None, help="timed runs per row (default 10 GPU, 2 CPU)")
+    parser.add_argument("--warmup", type=cli_types.count(0), default=2, help="untimed runs first (compiles, allocator)")
     parser.add_argument("--train-step", action="store_true", help="also time a training step at --batch samples")
-    parser.add_argument("--batch", type=int, default=2, help="samples per training step (--train-step)")
+    parser.add_argument("--batch", type=cli_types.count(1), default=2, help="samples per training step (--train-step)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         help="model config override KEY=VALUE below model (repeatable)")
     parser.add_argument("--tag", default="", help="label written into every row (e.g. the override set)")
@@ -232,18 +236,11 @@ def _parse(args):
         raise SystemExit("--device: cuda requested but CUDA is not available (use --device cpu)")
     on_gpu = device.type == "cuda"
     scale = args.scale or ("paper" if on_gpu else "cpu")
-    res = args.resolution or {"paper": "224x400", "cpu": "112x200", "tiny": "56x100"}[scale]
-    try:
-        height, width = (int(x) for x in res.lower().split("x"))
-    except ValueError:
-        raise SystemExit(f"--resolution: expected HxW like 224x400, got {res!r}") from None
-    if height < 1 or width < 1:
-        raise SystemExit(f"--resolution: expected positive sizes, got {res!r}")
+    height, width = args.resolution or {"paper": (224, 400), "gpu": (112, 200), "cpu": (112, 200),
+                                        "tiny": (56, 100)}[scale]
     precisions = [check_precision(p.strip(), name="--precision")
                   for p in (args.precision or ("fp32,bf16" if on_gpu else "fp32")).split(",") if p.strip()]
     repeats = args.repeats or (10 if on_gpu else 2)
-    if repeats < 1 or args.warmup < 0 or args.batch < 1:
-        raise SystemExit("--repeats, --batch: expected >= 1; --warmup: expected >= 0")
     return device, scale, height, width, precisions, repeats
 
 

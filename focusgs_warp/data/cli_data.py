@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from focusgs_warp.cli_types import count, size_hw
+
 
 def _resolution(text: str):
     """'224x400' -> the named rig size; any other 'HxW' -> (H, W) ints."""
@@ -11,13 +13,7 @@ def _resolution(text: str):
 
     if text in RESOLUTIONS:
         return text
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HxW like 224x400, got {text!r}") from None
-    if h < 16 or w < 16:
-        raise argparse.ArgumentTypeError(f"expected H, W >= 16, got {text!r}")
-    return (h, w)
+    return size_hw(text)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,10 +22,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", required=True, choices=("train", "val", "test"))
     parser.add_argument("--resolution", default="224x400", type=_resolution,
                         help="HxW: the rig's 1600x900 calibration scaled exactly (224x400, 112x200, 56x100, ...)")
-    parser.add_argument("--samples-per-scene", type=int, default=8, help="bins per scene (default 8)")
-    parser.add_argument("--seed", type=int, default=0, help="placement / pseudo-depth seed (default 0)")
-    parser.add_argument("--spp", type=int, default=4, help="RGB samples per pixel (default 4)")
+    parser.add_argument("--samples-per-scene", type=count(1), default=8, help="bins per scene (default 8)")
+    parser.add_argument("--seed", type=count(0), default=0, help="placement / pseudo-depth seed (default 0)")
+    parser.add_argument("--spp", type=count(1), default=4, help="RGB samples per pixel (default 4)")
     parser.add_argument("--device", default="cpu", help="ray-casting device: cpu or cuda[:N] (default cpu)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing split (default: merge the new samples into its manifest)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -41,8 +39,10 @@ def main(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     manifest = build_dataset(args.scenes, args.out, split=args.split, resolution=args.resolution,
                              samples_per_scene=args.samples_per_scene, seed=args.seed, spp=args.spp,
-                             device=args.device, progress=not args.no_progress)
+                             device=args.device, progress=not args.no_progress, overwrite=args.overwrite)
     minutes = (time.perf_counter() - start) / 60
-    count = len(manifest["samples"])
-    print(f"wrote {count} samples to {args.out}/{args.split} ({count / minutes:.1f} samples/min)")
+    count = len(args.scenes) * args.samples_per_scene
+    total = len(manifest["samples"])
+    print(f"wrote {count} samples to {args.out}/{args.split} ({count / minutes:.1f} samples/min); "
+          f"the split now holds {total}")
     return 0

@@ -84,6 +84,10 @@ class AmbiguityConfig:
         return self.tau_g * self.tau_g_reference_width / width
 
     def __post_init__(self) -> None:
+        from focusgs_warp.ops.ambiguity import check_depth_range, check_kernel_size
+
+        check_kernel_size(self.kernel_size)
+        check_depth_range(self.depth_range)
         check_finite_float("tau_g", self.tau_g, minimum=0.0)
         if self.tau_g_reference_width is not None and (isinstance(self.tau_g_reference_width, bool) or not isinstance(
                 self.tau_g_reference_width, int) or self.tau_g_reference_width < 1):

@@ -45,6 +45,11 @@ class RunConfig:
     data: DataConfig = field(default_factory=DataConfig)
     row: str = "focusgs"
 
+    def __post_init__(self) -> None:
+        from focusgs_warp.train.run_checks import check_run_config
+
+        check_run_config(self)
+
 
 def load_run_config(path: str, overrides=()) -> RunConfig:
     return load_yaml(RunConfig, path, overrides)
@@ -73,11 +78,11 @@ def open_dataset(cfg: DataConfig, split: str):
 
 def model_from_checkpoint(path: str, *, device="cpu") -> tuple[FocusGS, RunConfig, dict]:
     """Rebuild the model of a ``focusgs train`` checkpoint and load its weights."""
-    from focusgs_warp.train.checkpoint import read_checkpoint
+    from focusgs_warp.train.checkpoint import CheckpointError, read_checkpoint
 
     ckpt = read_checkpoint(path, map_location="cpu")
     if not ckpt.get("config"):
-        raise ValueError(f"{path}: checkpoint has no run config (was it written by `focusgs train`?)")
+        raise CheckpointError(f"{path}: checkpoint has no run config (was it written by `focusgs train`?)")
     cfg = run_config_from_dict(ckpt["config"])
     model = FocusGS(cfg.model, restore=True)
     model.load_state_dict(ckpt["model"])
