@@ -31,6 +31,7 @@ model:
     attn_scopes: null
     num_heads: 2
     norm_groups: 8
+    rgb_skip: false
     grad_checkpointing: false
   ambiguity:
     tau_g: 3.0

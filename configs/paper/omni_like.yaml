@@ -37,6 +37,7 @@ model:
     - joint
     num_heads: 8
     norm_groups: 32
+    rgb_skip: false
     grad_checkpointing: false
   ambiguity:
     tau_g: 3.0

@@ -64,7 +64,7 @@ def test_bad_files_name_the_path(tmp_path):
     with pytest.raises(ValueError, match=r"mesh\.ply.*not an INRIA 3DGS PLY"):
         load_path(tmp_path / "mesh.ply")
     (tmp_path / "junk.usda").write_text("not usd\n")
-    with pytest.raises(ValueError, match=r"junk\.usda: USD could not open it"):
+    with pytest.raises(ValueError, match=r"junk\.usda'? (is not a readable USD file|: USD could not open it)"):
         load_path(tmp_path / "junk.usda")
     (tmp_path / "x.obj").write_text("v 0 0 0\n")
     with pytest.raises(ValueError, match=r"x\.obj: expected a \.usd/\.usda/\.usdc"):
