@@ -17,7 +17,10 @@
    small shift ``b``, 0 on sky. :func:`relative_depth_from_disparity` then post-processes it exactly as
    Omni-Scene's loader does into the PCC reference in [0, 1].
 
-All functions take and return float32 numpy arrays [H, W]; depth in metres, 0 = no surface.
+All functions take and return float32 numpy arrays [H, W]; depth in metres, 0 = no surface. Each seeded
+function draws its random numbers first and then calls a deterministic core
+(:func:`pseudo_metric_depth_from_noise`, :func:`relative_disparity_from_draws`), so the torch twin in
+``focusgs_warp.data.pseudo_depth_torch`` (batched, on any device) is tested against it on the same draws.
 """
 
 from __future__ import annotations
@@ -39,10 +42,9 @@ def _check_depth(name: str, depth) -> np.ndarray:
     return depth.astype(np.float32)
 
 
-def _smooth_field(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float) -> np.ndarray:
-    """Zero-mean, unit-std smooth noise [H, W]."""
-    field = cv2.GaussianBlur(rng.standard_normal(shape).astype(np.float32), (0, 0), sigma_px,
-                             borderType=cv2.BORDER_REFLECT)
+def _standardised_blur(white: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Zero-mean, unit-std smooth noise [H, W] from white noise [H, W] (float32)."""
+    field = cv2.GaussianBlur(white, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
     return (field - field.mean()) / max(float(field.std()), 1e-6)
 
 
@@ -70,24 +72,58 @@ def _holes(rng: np.random.Generator, shape: tuple[int, int], fraction: float) ->
     return mask.astype(bool)
 
 
+def _check_metric_options(**options) -> None:
+    for name in ("scale_sigma", "field_sigma", "noise_sigma", "hole_fraction"):
+        if name in options:
+            check_finite_float(name, options[name], minimum=0.0)
+    check_finite_float("blur_px", options["blur_px"], minimum=0.0, strict=True)
+    check_finite_float("sky_depth", options["sky_depth"], minimum=0.0, strict=True)
+
+
 def pseudo_metric_depth(depth_gt, rng: np.random.Generator, *, scale_sigma: float = 0.08,
                         field_sigma: float = 0.04, blur_px: float = 1.5, noise_sigma: float = 0.02,
                         hole_fraction: float = 0.02, sky_depth: float = 200.0) -> tuple[np.ndarray, np.ndarray]:
-    """Metric3D-like depth [H, W] (m, 0 in holes) and confidence [H, W] in [0, 1] from GT depth [H, W]."""
+    """Metric3D-like depth [H, W] (m, 0 in holes) and confidence [H, W] in [0, 1] from GT depth [H, W].
+
+    Draws, in this order: the log-scale ``N(0, scale_sigma)``, the field's white noise [H, W], the per-pixel
+    noise [H, W] and the holes; then applies :func:`pseudo_metric_depth_from_noise`."""
     depth_gt = _check_depth("depth_gt", depth_gt)
-    for name, value in (("scale_sigma", scale_sigma), ("field_sigma", field_sigma), ("noise_sigma", noise_sigma),
-                        ("hole_fraction", hole_fraction)):
-        check_finite_float(name, value, minimum=0.0)
-    check_finite_float("blur_px", blur_px, minimum=0.0, strict=True)
-    check_finite_float("sky_depth", sky_depth, minimum=0.0, strict=True)
+    _check_metric_options(scale_sigma=scale_sigma, field_sigma=field_sigma, noise_sigma=noise_sigma,
+                          hole_fraction=hole_fraction, blur_px=blur_px, sky_depth=sky_depth)
+    h, w = depth_gt.shape
+    scale = float(np.exp(rng.normal(0.0, scale_sigma)))
+    field_noise = rng.standard_normal((h, w)).astype(np.float32)
+    pixel_noise = rng.standard_normal((h, w)).astype(np.float32)
+    holes = _holes(rng, (h, w), hole_fraction) if hole_fraction > 0 else np.zeros((h, w), dtype=bool)
+    return pseudo_metric_depth_from_noise(depth_gt, scale=scale, field_noise=field_noise, pixel_noise=pixel_noise,
+                                          holes=holes, field_sigma=field_sigma, blur_px=blur_px,
+                                          noise_sigma=noise_sigma, sky_depth=sky_depth)
+
+
+def pseudo_metric_depth_from_noise(depth_gt, *, scale: float, field_noise, pixel_noise, holes,
+                                   field_sigma: float = 0.04, blur_px: float = 1.5, noise_sigma: float = 0.02,
+                                   sky_depth: float = 200.0) -> tuple[np.ndarray, np.ndarray]:
+    """The deterministic part of :func:`pseudo_metric_depth`, given its random draws.
+
+    Args:
+        depth_gt: GT camera-z depth [H, W], m (0 = sky).
+        scale: the per-image scale factor (``exp`` of the drawn log-scale).
+        field_noise: white noise [H, W] that becomes the smooth field (blurred, standardised).
+        pixel_noise: standard normal noise [H, W] of the per-pixel multiplicative error.
+        holes: bool [H, W], True where the prediction is dropped (depth 0, confidence 0).
+    """
+    depth_gt = _check_depth("depth_gt", depth_gt)
+    _check_metric_options(field_sigma=field_sigma, noise_sigma=noise_sigma, blur_px=blur_px, sky_depth=sky_depth)
+    for name, arr in (("field_noise", field_noise), ("pixel_noise", pixel_noise), ("holes", holes)):
+        if np.shape(arr) != depth_gt.shape:
+            raise ValueError(f"{name}: expected shape {list(depth_gt.shape)}, got {list(np.shape(arr))}")
     h, w = depth_gt.shape
     px = w / REFERENCE_WIDTH
-    scale = float(np.exp(rng.normal(0.0, scale_sigma)))
-    field = np.exp(field_sigma * _smooth_field(rng, (h, w), 25.0 * px))
+    field = np.exp(field_sigma * _standardised_blur(np.asarray(field_noise, dtype=np.float32), 25.0 * px))
     inv = _blurred_inverse_depth(depth_gt, blur_px * px)
     surface = depth_gt > 0
     blurred = np.where(inv > 0, 1.0 / np.maximum(inv, 1e-6), 0.0)
-    noise = 1.0 + noise_sigma * rng.standard_normal((h, w)).astype(np.float32)
+    noise = 1.0 + noise_sigma * np.asarray(pixel_noise, dtype=np.float32)
     pred = np.where(surface, blurred * scale * field * noise, sky_depth)
     pred = np.maximum(pred, 0.0)
     log_d = np.log(np.where(surface, depth_gt, sky_depth))
@@ -95,23 +131,41 @@ def pseudo_metric_depth(depth_gt, rng: np.random.Generator, *, scale_sigma: floa
     edge = np.sqrt(gx**2 + gy**2) / px
     conf = 0.95 * np.exp(-edge / 0.15) * np.exp(-np.where(surface, pred, 0.0) / 120.0)
     conf = np.where(surface, conf, 0.05)
-    holes = _holes(rng, (h, w), hole_fraction) if hole_fraction > 0 else np.zeros((h, w), dtype=bool)
+    holes = np.asarray(holes, dtype=bool)
     pred[holes], conf[holes] = 0.0, 0.0
     return pred.astype(np.float32), np.clip(conf, 0.0, 1.0).astype(np.float32)
 
 
 def pseudo_relative_disparity(depth_gt, rng: np.random.Generator, *, blur_px: float = 1.0,
                               shift_max: float = 0.05) -> np.ndarray:
-    """DA-v2-like relative disparity [H, W] (unitless, >= 0, 0 on sky) from GT depth [H, W]."""
+    """DA-v2-like relative disparity [H, W] (unitless, >= 0, 0 on sky) from GT depth [H, W].
+
+    Draws ``gain ~ U(8, 12)`` then ``shift ~ U(0, shift_max)`` (nothing for an all-sky image) and applies
+    :func:`relative_disparity_from_draws`."""
     depth_gt = _check_depth("depth_gt", depth_gt)
     check_finite_float("blur_px", blur_px, minimum=0.0, strict=True)
     check_finite_float("shift_max", shift_max, minimum=0.0)
     inv = _blurred_inverse_depth(depth_gt, blur_px * depth_gt.shape[1] / REFERENCE_WIDTH)
-    peak = float(inv.max())
-    if peak <= 0:
+    if float(inv.max()) <= 0:
         return np.zeros_like(depth_gt)
-    a = float(rng.uniform(8.0, 12.0)) / peak
-    b = float(rng.uniform(0.0, shift_max)) * 10.0
+    gain = float(rng.uniform(8.0, 12.0))
+    return _disparity(depth_gt, inv, gain, float(rng.uniform(0.0, shift_max)))
+
+
+def relative_disparity_from_draws(depth_gt, *, gain: float, shift: float, blur_px: float = 1.0) -> np.ndarray:
+    """The deterministic part of :func:`pseudo_relative_disparity`: ``gain / max(blur(1/d)) * blur(1/d)
+    + 10 shift`` on surface pixels, 0 on sky (all zeros for an all-sky image)."""
+    depth_gt = _check_depth("depth_gt", depth_gt)
+    check_finite_float("blur_px", blur_px, minimum=0.0, strict=True)
+    inv = _blurred_inverse_depth(depth_gt, blur_px * depth_gt.shape[1] / REFERENCE_WIDTH)
+    if float(inv.max()) <= 0:
+        return np.zeros_like(depth_gt)
+    return _disparity(depth_gt, inv, float(gain), float(shift))
+
+
+def _disparity(depth_gt: np.ndarray, inv: np.ndarray, gain: float, shift: float) -> np.ndarray:
+    a = gain / float(inv.max())
+    b = shift * 10.0
     return np.where(depth_gt > 0, a * inv + b, 0.0).astype(np.float32)
 
 
@@ -133,4 +187,5 @@ def relative_depth_from_disparity(disparity) -> np.ndarray:
     return ((depth - lo) / (hi - lo)).astype(np.float32)
 
 
-__all__ = ["pseudo_metric_depth", "pseudo_relative_disparity", "relative_depth_from_disparity"]
+__all__ = ["pseudo_metric_depth", "pseudo_metric_depth_from_noise", "pseudo_relative_disparity",
+           "relative_depth_from_disparity", "relative_disparity_from_draws"]
