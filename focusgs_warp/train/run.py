@@ -14,6 +14,7 @@ from typing import Literal
 import torch
 
 from focusgs_warp.config import ConfigError, from_dict, load_yaml, to_dict
+from focusgs_warp.data.online import OnlineConfig
 from focusgs_warp.model.focusgs import FocusGS, FocusGSConfig
 from focusgs_warp.train.losses import LossConfig
 from focusgs_warp.train.trainer import TrainerConfig
@@ -24,15 +25,19 @@ class DataConfig:
     """Where samples come from."""
 
     root: str = "data/synthetic"
-    """Dataset root (``focusgs data build --out ROOT``, or an Omni-Scene / RealEstate10K root)."""
-    kind: Literal["synthetic", "omniscene", "re10k"] = "synthetic"
-    """Which loader reads ``root``."""
+    """Dataset root (``focusgs data build --out ROOT``, an Omni-Scene / RealEstate10K root, or for the online
+    kind the folder of its USD streets, generated there when missing)."""
+    kind: Literal["synthetic", "omniscene", "re10k", "online"] = "synthetic"
+    """Which loader reads ``root``; "online" renders bins on the training device (``data.online``)."""
     train_split: str = "train"
     """Split used by ``focusgs train``."""
     eval_split: str = "test"
     """Split used by ``focusgs eval`` unless ``--split`` is given."""
     resolution: tuple[int, int] | None = None
-    """Resize to (H, W) for the loaders that support it (Omni-Scene bins); None keeps the stored size."""
+    """Resize to (H, W) for the loaders that support it (Omni-Scene bins); None keeps the stored size. The
+    online kind renders at this size (required there)."""
+    online: OnlineConfig = field(default_factory=OnlineConfig)
+    """Settings of the online kind (``focusgs_warp.data.online``)."""
 
 
 @dataclass(frozen=True)
@@ -56,6 +61,12 @@ def run_config_from_dict(data: dict) -> RunConfig:
 
 def open_dataset(cfg: DataConfig, split: str):
     """The torch Dataset of ``split`` (items are :class:`focusgs_warp.data.sample.Sample`)."""
+    if cfg.kind == "online":
+        from focusgs_warp.data.online import open_online
+
+        if cfg.resolution is None:
+            raise ConfigError("data.resolution: the online data kind needs (H, W), e.g. [224, 400]")
+        return open_online(cfg.online, split, scene_dir=cfg.root, resolution=tuple(cfg.resolution))
     if not os.path.isdir(cfg.root):
         raise ConfigError(f"data.root: dataset folder not found: {cfg.root!r} (build one with `focusgs data build`)")
     if cfg.kind == "synthetic":
