@@ -17,6 +17,7 @@ COMMANDS: dict[str, dict[str, tuple[str, str]]] = {
         "ambiguity": ("focusgs_warp.bench.ambiguity", "ambiguity mask + ray lifting + query sampling medians"),
         "sparse-conv": ("focusgs_warp.bench.sparse_conv", "sparse conv map build/forward/backward medians (Warp vs dense conv3d)"),
         "model": ("focusgs_warp.bench.model", "latency and memory of each comparison row, batch 1"),
+        "data": ("focusgs_warp.bench.data", "bins/s of the online data kind (ray cast, pseudo depth, total)"),
     },
     "demo": {"": ("focusgs_warp.demo", "scene -> reconstruct with the shipped checkpoint -> novel views, metrics, USD/PLY")},
     "train": {"": ("focusgs_warp.train.cli_train", "train a model from a run config (CPU, CUDA, torchrun)")},

@@ -190,3 +190,20 @@ def test_bad_arguments_name_the_argument(streets):
         generate_scenes([], "unused")
     with pytest.raises(ValueError, match="seeds"):
         generate_scenes([1, 1], "unused")
+
+
+def test_focusgs_train_runs_on_the_online_kind(tmp_path):
+    """`focusgs train` with data.kind=online: streets generated into data.root, one step, a checkpoint."""
+    import os
+
+    from focusgs_warp.cli import main
+
+    config = os.path.join(os.path.dirname(__file__), "..", "..", "configs", "tiny", "focusgs.yaml")
+    out = tmp_path / "run"
+    assert main(["train", "--config", config, "--device", "cpu", "data.kind=online", f"data.root={tmp_path / 's'}",
+                 "data.online.train_scenes=1", "data.online.spp=1", "data.online.device=cpu",
+                 f"trainer.out_dir={out}", "trainer.max_steps=1", "trainer.warmup_steps=1",
+                 "trainer.progress_bar=false", "trainer.tensorboard=false", "trainer.preview_every=0",
+                 "model.completion.n_queries=100", "model.completion.n_blocks=1"]) == 0
+    assert sorted(os.listdir(out / "checkpoints")) == ["step_00000001.pt"]
+    assert os.path.isfile(tmp_path / "s" / f"street_{TRAIN_SEED_START:07d}.usda")
