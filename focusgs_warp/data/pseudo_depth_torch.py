@@ -14,18 +14,19 @@ the numpy path, by design:
   by ``cv2.ellipse``'s polygon fill: the same ellipses up to their boundary pixels.
 
 Gaussian blurs follow ``cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)`` on float32
-images: kernel size ``round(8 sigma + 1) | 1``, taps ``exp(-x^2 / (2 sigma^2))`` normalised, separable
-(rows, then columns), the border mirrored with the edge pixel repeated (``fedcba|abcdef|fedcba``).
+images: kernel size ``round(8 sigma + 1) | 1``, taps ``exp(-x^2 / (2 sigma^2))`` normalised, separable,
+the border mirrored with the edge pixel repeated (``fedcba|abcdef|fedcba``); computed as two matrix
+products (:func:`blur_matrix`).
 
 Shapes: depth maps ``[V, H, W]`` float32 in metres (0 = no surface); per-view draws ``[V]``.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
-import torch.nn.functional as F
 
 from focusgs_warp.checks import check_finite_float
 from focusgs_warp.data.pseudo_depth import REFERENCE_WIDTH
@@ -72,19 +73,28 @@ def reflect_indices(n: int, pad: int, *, device=None) -> torch.Tensor:
     return torch.where(p >= n, 2 * n - 1 - p, p)
 
 
+@functools.lru_cache(maxsize=32)
+def blur_matrix(n: int, sigma: float, device: str = "cpu") -> torch.Tensor:
+    """The 1-D blur along an axis of length ``n`` as a matrix, float32 [n, n]: ``out = A @ x`` applies the
+    cv2 taps with BORDER_REFLECT (the folded-back taps summed into their source columns)."""
+    taps = gaussian_kernel1d(sigma).double()
+    k = taps.numel()
+    pad = (k - 1) // 2
+    cols = reflect_indices(n, pad)[torch.arange(n)[:, None] + torch.arange(k)[None]]  # [n, K] source pixels
+    out = torch.zeros((n, n), dtype=torch.float64).scatter_add_(1, cols, taps.expand(n, k).contiguous())
+    return out.float().to(device)
+
+
 def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
-    """``cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)`` of each image [V, H, W]."""
+    """``cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)`` of each image [V, H, W].
+
+    Two matrix products (``A_h X A_w^T``, :func:`blur_matrix`) rather than a convolution: exact float32
+    on CUDA too (cuDNN convolutions default to TF32; float32 matmuls do not) and deterministic."""
     if images.ndim != 3:
         raise ValueError(f"images: expected shape [V, H, W], got {list(images.shape)}")
-    taps = gaussian_kernel1d(sigma, device=images.device)
-    pad = (taps.numel() - 1) // 2
     _, h, w = images.shape
-    x = images.float()[:, None]
-    x = x.index_select(3, reflect_indices(w, pad, device=images.device))
-    x = F.conv2d(x, taps.view(1, 1, 1, -1))
-    x = x.index_select(2, reflect_indices(h, pad, device=images.device))
-    x = F.conv2d(x, taps.view(1, 1, -1, 1))
-    return x[:, 0]
+    dev = str(images.device)
+    return blur_matrix(h, float(sigma), dev) @ images.float() @ blur_matrix(w, float(sigma), dev).T
 
 
 def blurred_inverse_depth(depth: torch.Tensor, sigma_px: float) -> torch.Tensor:
@@ -269,6 +279,6 @@ def _check_generator(generator, depth: torch.Tensor) -> None:
         raise ValueError(f"generator: expected one on {depth.device}, got one on {generator.device}")
 
 
-__all__ = ["blurred_inverse_depth", "ellipse_mask", "gaussian_blur", "gaussian_kernel1d", "pseudo_metric_depth",
+__all__ = ["blur_matrix", "blurred_inverse_depth", "ellipse_mask", "gaussian_blur", "gaussian_kernel1d", "pseudo_metric_depth",
            "pseudo_metric_depth_from_noise", "pseudo_relative_disparity", "random_holes", "reflect_indices",
            "relative_depth_from_disparity", "relative_disparity_from_draws"]

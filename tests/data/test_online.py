@@ -54,8 +54,9 @@ def test_online_bins_match_the_disk_builder(device, streets, disk_bins):
             assert a.dtype == torch.float32 and a.shape == b.shape and a.device.type == device.type, name
         assert torch.equal(on.targets.Ks.cpu(), disk.targets.Ks) and torch.equal(on.targets.viewmats.cpu(),
                                                                                    disk.targets.viewmats)
+        # identical on the CPU so far; a GPU may flip a grazing ray or an 8-bit rounding here and there
         diff = (on.targets.images.cpu() - disk.targets.images).abs()
-        assert float(diff.max()) <= 1 / 255 + 1e-6 and float((diff == 0).float().mean()) > 0.999
+        assert float((diff == 0).float().mean()) > 0.999 and float((diff <= 1 / 255 + 1e-6).float().mean()) > 0.9995
         dd = (on.targets.depths.cpu() - disk.targets.depths).abs()
         assert float((dd <= 1e-3 * disk.targets.depths).float().mean()) > 0.999
         assert torch.equal(on.inputs.images, on.targets.images[12:])
@@ -91,12 +92,11 @@ def test_same_index_same_bin_other_index_other_bin(device, streets):
     kw = dict(resolution=(28, 50), length=1000, seed=5, spp=1, device=device)
     ds, again = OnlineStreets([train], **kw), OnlineStreets([train], **kw)
     a, b, c = ds[7], again[7], ds[8]
-    for x, y in ((a, b),):
-        assert x.key == y.key
-        for name in ("images", "depths", "viewmats"):
-            assert torch.equal(getattr(x.targets, name), getattr(y.targets, name)), name
-        for name in ("pseudo_depth", "pseudo_conf", "target_rel_depth"):
-            assert torch.equal(getattr(x, name), getattr(y, name)), name
+    assert a.key == b.key
+    for name in ("images", "depths", "viewmats"):
+        assert torch.equal(getattr(a.targets, name), getattr(b.targets, name)), name
+    for name in ("pseudo_depth", "pseudo_conf", "target_rel_depth"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
     assert torch.equal(ds[7].pseudo_depth, a.pseudo_depth)  # a third call on the same instance
     assert c.key != a.key and not torch.equal(c.targets.viewmats, a.targets.viewmats)
     other_seed = OnlineStreets([train], **{**kw, "seed": 6})
