@@ -19,7 +19,8 @@ import argparse
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cuda", help="cpu or cuda[:i] (default cuda)")
-    parser.add_argument("--resolution", nargs="+", default=["112x200", "224x400"], help="HxW sizes (default 112x200 224x400)")
+    parser.add_argument("--resolution", nargs="+", default=["112x200", "224x400"],
+                        help="HxW sizes (default 112x200 224x400)")
     parser.add_argument("--scenes", type=int, default=4, help="train-split streets to load (default 4)")
     parser.add_argument("--scene-dir", default="data/online_scenes/train", help="where the streets are generated")
     parser.add_argument("--workers", type=int, default=None, help="scene-generation processes (default: all cores)")

@@ -14,8 +14,8 @@ ray caster unchanged (the kernel of ``focusgs data build``, so the pictures are 
 is O(triangles) and a street has ~3-10k triangles of which 1-3 cars (~200-650 vertices) move. The refit
 boxes of the moved cars grow, but the timing of 6 views at 112x200 on the (noisy, shared) CPU was within
 noise of a freshly built BVH at the start, middle and end of a street's time range; a GPU comparison is
-not measured. Vertices after a move equal ``load_usd_mesh`` at that time up to one float32 ulp (tested). Deforming meshes
-(time-sampled points, topology or visibility) are rejected. The scene-generation helper starts
+not measured. Vertices after a move equal ``load_usd_mesh`` at that time up to one float32 ulp (tested).
+Deforming meshes (time-sampled points, topology or visibility) are rejected. The scene-generation helper starts
 processes with "spawn": a script calling it needs the usual ``if __name__ == "__main__":`` guard.
 
 Bins: with ``bins_per_scene=k`` (the test split) bin ``i`` is bin ``i % k`` of scene ``i // k``, placed

@@ -279,6 +279,7 @@ def _check_generator(generator, depth: torch.Tensor) -> None:
         raise ValueError(f"generator: expected one on {depth.device}, got one on {generator.device}")
 
 
-__all__ = ["blur_matrix", "blurred_inverse_depth", "ellipse_mask", "gaussian_blur", "gaussian_kernel1d", "pseudo_metric_depth",
+__all__ = ["blur_matrix", "blurred_inverse_depth", "ellipse_mask", "gaussian_blur", "gaussian_kernel1d",
+           "pseudo_metric_depth",
            "pseudo_metric_depth_from_noise", "pseudo_relative_disparity", "random_holes", "reflect_indices",
            "relative_depth_from_disparity", "relative_disparity_from_draws"]
