@@ -26,7 +26,8 @@ bin's seed, so index ``i`` gives the same bin every time on one device (CPU and 
 
 With ``quantize=True`` (default) the sample also carries the disk format's rounding: RGB to 8-bit levels,
 depth, pseudo depth, confidence and disparity through float16, and the PCC reference computed from the
-rounded disparity, exactly as ``load_sample`` sees them. Use ``num_workers=0`` with a CUDA device.
+rounded disparity, exactly as ``load_sample`` sees them. Use ``num_workers=0`` with a CUDA device (a CUDA
+dataset raises inside a DataLoader worker); on the CPU, forked workers give the same bins (tested).
 """
 
 from __future__ import annotations

@@ -207,3 +207,14 @@ def test_focusgs_train_runs_on_the_online_kind(tmp_path):
                  "model.completion.n_queries=100", "model.completion.n_blocks=1"]) == 0
     assert sorted(os.listdir(out / "checkpoints")) == ["step_00000001.pt"]
     assert os.path.isfile(tmp_path / "s" / f"street_{TRAIN_SEED_START:07d}.usda")
+
+
+def test_cpu_dataloader_workers_give_the_same_bins(streets):
+    """Forked CPU workers inherit the streets (Warp CPU meshes included) and render the same samples."""
+    _, train, _ = streets
+    ds = OnlineStreets([train], resolution=(28, 50), length=3, spp=1)
+    direct = [ds[i] for i in range(3)]
+    loaded = [s for batch in DataLoader(ds, batch_size=1, num_workers=2, collate_fn=list) for s in batch]
+    for a, b in zip(direct, loaded):
+        assert a.key == b.key and torch.equal(a.targets.images, b.targets.images)
+        assert torch.equal(a.pseudo_depth, b.pseudo_depth) and torch.equal(a.target_rel_depth, b.target_rel_depth)
