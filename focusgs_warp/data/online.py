@@ -70,6 +70,20 @@ class OnlineConfig:
     quantize: bool = True
     """Round like the disk format (8-bit RGB, float16 depths)."""
 
+    def __post_init__(self) -> None:
+        for name in ("train_scenes", "test_scenes", "train_length", "test_bins_per_scene", "spp"):
+            check_positive_int(name, getattr(self, name))
+        check_positive_int("seed", self.seed, minimum=0)
+        if self.workers is not None:
+            check_positive_int("workers", self.workers)
+        if self.device != "auto":
+            try:
+                kind = torch.device(self.device).type
+            except (RuntimeError, TypeError):
+                kind = None
+            if kind not in ("cpu", "cuda"):
+                raise ValueError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}")
+
 
 def open_online(cfg: OnlineConfig, split: Literal["train", "test"], *, scene_dir, resolution) -> "OnlineStreets":
     """The ``split`` of the online kind: generates the split's missing streets into ``scene_dir`` first."""

@@ -143,6 +143,9 @@ def test_open_dataset_builds_the_online_kind(streets, tmp_path):
         open_dataset(cfg.data, "val")
     with pytest.raises(ConfigError, match="data.online.spp"):
         run_config_from_dict({"data": {"online": {"spp": "four"}}})
+    for key, value in (("train_scenes", 0), ("spp", 0), ("device", "tpu"), ("workers", 0)):
+        with pytest.raises(ConfigError, match=key):
+            run_config_from_dict({"data": {"online": {key: value}}})
 
 
 def test_the_trainers_data_path_accepts_device_samples(device, streets):
