@@ -127,6 +127,14 @@ def test_seeded_path_statistics_and_determinism(device):
     ok = (depth > 0) & ~holes
     log_scale = torch.stack([torch.log(pred[v][ok[v]] / depth[v][ok[v]]).median() for v in range(64)])
     assert 0.05 < float(log_scale.std()) < 0.12 and abs(float(log_scale.mean())) < 0.04
+    # the numpy model's seeded path on the same maps: the same hole share and scale spread
+    rng = np.random.default_rng(0)
+    ref = [pd_np.pseudo_metric_depth(d, rng)[0] for d in depth.cpu().numpy()]
+    ref_holes = np.mean([(r == 0).mean() for r in ref])
+    assert abs(float(frac.mean()) / ref_holes - 1) < 0.25, (float(frac.mean()), ref_holes)
+    d_np = depth.cpu().numpy()
+    ref_scale = [np.median(np.log(r[(d > 0) & (r > 0)] / d[(d > 0) & (r > 0)])) for r, d in zip(ref, d_np)]
+    assert 0.05 < float(np.std(ref_scale)) < 0.12
     disp = pd_t.pseudo_relative_disparity(depth, generator=gen(2))
     peak = disp.amax(dim=(1, 2))
     assert float(peak.min()) >= 8.0 and float(peak.max()) <= 12.5 and (disp[depth == 0] == 0).all()
