@@ -22,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     parser.add_argument("--checkpoint", default=ASSET, help="checkpoint (default: the shipped demo checkpoint)")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
+    parser.add_argument("--precision", default="fp32", help="fp32 or bf16 (bfloat16 autocast of the networks)")
     parser.add_argument("--seed", type=int, default=SCENE_SEED, help="scene seed (default 101, unseen in training)")
 
 
@@ -44,6 +45,8 @@ def main(args) -> int:
     import torch
 
     from focusgs_warp.eval.cli_render import save_views
+    from focusgs_warp.eval.compare import save_compare
+    from focusgs_warp.precision import autocast, check_precision, configure
     from focusgs_warp.eval.evaluate import evaluate_sample
     from focusgs_warp.io import Cameras, export_gaussians, export_ply, validate_stage
     from focusgs_warp.train.objective import render
@@ -51,6 +54,7 @@ def main(args) -> int:
 
     if not os.path.isfile(args.checkpoint):
         raise SystemExit(f"--checkpoint: file not found: {args.checkpoint}")
+    configure(check_precision(args.precision, name="--precision"))
     device = torch.device(args.device) if args.device else default_device()
     start = time.perf_counter()
     model, cfg, ckpt = model_from_checkpoint(args.checkpoint, device=device)
@@ -60,14 +64,16 @@ def main(args) -> int:
     scene, sample = build_sample(args.out, args.seed, (height, width), device)
     sample = sample.to(device)
     print(f"[2/4] reconstructing with {os.path.basename(args.checkpoint)} ({cfg.row}, step {ckpt.get('step')}) ...")
-    row = evaluate_sample(model, sample)
-    with torch.no_grad():
+    row = evaluate_sample(model, sample, precision=args.precision)
+    with torch.no_grad(), autocast(device, args.precision):
         recon = model(sample)
+    with torch.no_grad():
         novel = [i for i, n in enumerate(sample.novel) if n]
         views = sample.targets.select(novel)
         rgb = render(recon.gaussians, views).rgb
-    print("[3/4] novel views ->", os.path.join(args.out, "novel"))
+    print("[3/4] novel views ->", os.path.join(args.out, "novel"), "and compare.png")
     save_views(rgb, views.names, os.path.join(args.out, "novel"))
+    save_compare(recon, sample, os.path.join(args.out, "compare.png"))
     usd = export_gaussians(recon.parts(), os.path.join(args.out, "reconstruction.usdc"),
                            cameras=Cameras.from_views(sample.inputs))
     problems = validate_stage(usd)

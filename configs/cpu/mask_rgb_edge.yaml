@@ -136,4 +136,14 @@ data:
   resolution:
   - 112
   - 200
+  online:
+    train_scenes: 64
+    test_scenes: 4
+    train_length: 1000000
+    test_bins_per_scene: 8
+    spp: 4
+    seed: 0
+    device: auto
+    workers: null
+    quantize: true
 row: mask_rgb_edge

@@ -8,7 +8,7 @@ Rows: ``pixel_baseline`` (a), ``depth_init`` (b), ``random_completion`` (c), ``f
 setting is 112x200 or smaller, ResNet-18 + FPN 64, a light U-Net, 64-channel completion and
 N_q = 60,000 * (112*200)/(224*400) = 15,000 (the same queries per pixel). The ``tiny`` setting (the
 demo checkpoint, 56x100) uses a 0.3 M-parameter CNN trunk + FPN 32 and N_q = 3,750. The ``gpu`` setting
-(112x200, one H100 call per row) uses ResNet-18 + FPN 64, a (64, 128, 256) U-Net with attention at every
+(112x200, one H100 call per row) uses ResNet-18 + FPN 64, a (64, 128, 192) U-Net with attention at every
 level and N_q = 15,000.
 """
 
@@ -60,7 +60,7 @@ def _trunk(scale: str, n_queries: int | None) -> FocusGSConfig:
         # trainable BN), a U-Net with attention at every level (per view at full resolution), bf16 in training.
         c = 64
         attention = MultiViewDeformableAttentionConfig(embed_dims=c, num_groups=4, num_learnable=2)
-        pixel = PixelBranchConfig(in_channels=c, channels=c, unet_channels=(64, 128, 256), attn_sr_ratios=(4, 4, 2),
+        pixel = PixelBranchConfig(in_channels=c, channels=c, unet_channels=(64, 128, 192), attn_sr_ratios=(4, 4, 2),
                                   attn_scopes=("view", "joint", "joint"), num_heads=4, norm_groups=16)
         return FocusGSConfig(
             backbone=BackboneConfig(name="resnet18", fpn_channels=c, frozen_bn=False), pixel=pixel,

@@ -118,10 +118,15 @@ SCALES = {
                              preview_every=250), "data/synthetic_112x200"),
     "tiny": ((56, 100), dict(max_steps=600, batch_size=1, warmup_steps=50, lr=1e-3, checkpoint_every=100,
                              preview_every=100, log_every=10), "data/demo"),
+    "gpu": ((112, 200), dict(max_steps=3000, batch_size=2, warmup_steps=200, lr=5e-4, checkpoint_every=500,
+                             preview_every=500, log_every=25, precision="bf16"), "data/online_scenes"),
 }
 """Per scale: training resolution, trainer settings and dataset root. The paper setting follows the
 paper (AdamW 1e-4, backbone x0.1, 100k iterations, batch 4 = 2 per GPU on 2 GPUs); the CPU and tiny
-settings train from scratch for minutes, so the tiny one uses lr 1e-3 (documented in the README)."""
+settings train from scratch for minutes, so the tiny one uses lr 1e-3 (documented in the README). The gpu
+setting trains one row inside one GPU call (``scripts/gpu_train.py``): streets rendered on the fly on the
+GPU (data.kind=online), bf16, lr 5e-4 for a schedule of a few thousand steps, L1 only (no VGG weights on
+that machine: LPIPS is switched off explicitly, not dropped)."""
 
 
 def run_preset(row: str, scale: str) -> RunConfig:
@@ -136,6 +141,10 @@ def run_preset(row: str, scale: str) -> RunConfig:
     model = preset(row, scale=scale, n_queries=scaled_queries(60_000, h, w))
     # The paper's objective has LPIPS; at paper scale missing VGG weights are an error, not a dropped term.
     loss = LossConfig(lpips_required=scale == "paper")
-    return RunConfig(model=model, loss=loss,
-                     trainer=TrainerConfig(out_dir=f"runs/{scale}/{row}", **trainer),
-                     data=DataConfig(root=root, resolution=(h, w)), row=row)
+    data = DataConfig(root=root, resolution=(h, w))
+    if scale == "gpu":
+        loss = LossConfig(lambda_lpips=0.0, lambda_comp_lpips=0.0)
+        data = DataConfig(root=root, kind="online", resolution=(h, w),
+                          online=OnlineConfig(train_scenes=32, test_scenes=4, test_bins_per_scene=4))
+    return RunConfig(model=model, loss=loss, trainer=TrainerConfig(out_dir=f"runs/{scale}/{row}", **trainer),
+                     data=data, row=row)

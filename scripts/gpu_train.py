@@ -1,0 +1,138 @@
+"""One row, start to finish, inside one GPU call: streets -> train -> evaluate -> results and weights.
+
+    python scripts/gpu_train.py --row focusgs --out $OUT [--minutes 7] [--work /tmp/run] [key.path=value ...]
+
+1. ``configs/gpu/<row>.yaml`` (+ overrides) with ``data.kind=online``: the train and test streets are generated
+   in parallel on the machine's cores (``data.root``), bins are ray-cast on the GPU at every step.
+2. ``focusgs train`` in a subprocess; after ``--minutes`` it gets SIGTERM, saves a checkpoint and stops (the
+   schedule is ``trainer.max_steps``: choose it so the run ends inside the budget, then SIGTERM never fires).
+3. ``focusgs eval`` on the test split (fixed bins of streets training never sees), fp32; with ``--bf16-check``
+   also the PSNR between fp32 and bf16 renders of the same bins.
+4. Into ``--out`` (at most 8 files, what one call can send back): eval.json, summary.json, metrics.jsonl, compare.png (novel views of test bin 0: GT | render | depth |
+   where G_comp acts), train.log, and the weights (fp16, weights only, with the run config) as
+   ``weights.pt`` or, above 15 MiB, ``weights.pt.part00``, ``part01``, ... (``cat`` them back together).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
+PART = 15 * 2**20
+
+
+def run(cmd, log, timeout=None):
+    print("+", " ".join(cmd), flush=True)
+    with open(log, "a") as f:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
+        try:
+            return proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGTERM)  # the trainer saves a checkpoint and exits 143
+            return proc.wait()
+
+
+def export_weights(ckpt_path: str, out: str) -> list[str]:
+    import torch
+
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    state = {k: (v.half() if v.is_floating_point() else v) for k, v in ckpt["model"].items()}
+    slim = {"model": state, "config": ckpt["config"], "step": ckpt.get("step"), "extra": ckpt.get("extra", {}),
+            "weights_dtype": "float16"}
+    path = os.path.join(out, "weights.pt")
+    torch.save(slim, path)
+    size = os.path.getsize(path)
+    if size <= PART:
+        return [path]
+    parts = []
+    with open(path, "rb") as f:
+        for i in range(0, size, PART):
+            part = f"{path}.part{i // PART:02d}"
+            with open(part, "wb") as g:
+                g.write(f.read(PART))
+            parts.append(part)
+    os.remove(path)
+    return parts
+
+
+def bf16_check(ckpt_path: str, device: str, bins: int) -> dict:
+    """PSNR between fp32 and bf16 renders of the first test bins (same model, same queries)."""
+    import torch
+
+    from focusgs_warp.eval.metrics import psnr
+    from focusgs_warp.precision import autocast
+    from focusgs_warp.train.objective import render
+    from focusgs_warp.train.run import model_from_checkpoint, open_dataset
+
+    model, cfg, _ = model_from_checkpoint(ckpt_path, device=device)
+    data = open_dataset(cfg.data, "test")
+    out = []
+    for i in range(min(bins, len(data))):
+        s = data[i].to(device)
+        imgs = {}
+        for p in ("fp32", "bf16"):
+            with torch.no_grad(), autocast(device, p):
+                imgs[p] = render(model(s).gaussians, s.targets).rgb.clamp(0, 1)
+        out.append(float(psnr(imgs["bf16"], imgs["fp32"]).mean()))
+    return {"psnr_bf16_vs_fp32": out, "min": min(out)}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--row", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--work", default="/tmp/focusgs_run")
+    p.add_argument("--minutes", type=float, default=7.0)
+    p.add_argument("--device", default="cuda")
+    p.add_argument("--bf16-check", action="store_true")
+    p.add_argument("--no-weights", action="store_true", help="skip the weights export (rows that are not shipped)")
+    p.add_argument("overrides", nargs="*")
+    a = p.parse_args()
+    os.makedirs(a.out, exist_ok=True)
+    log = os.path.join(a.out, "train.log")
+    run_dir = os.path.join(a.work, a.row)
+    cfg = ["--config", f"configs/gpu/{a.row}.yaml"]
+    over = [f"trainer.out_dir={run_dir}", "trainer.progress_bar=false", f"data.root={a.work}/streets", *a.overrides]
+    t0 = time.time()
+    py = [sys.executable, "-m", "focusgs_warp.cli"]
+    rc = run(py + ["train", *cfg, "--device", a.device, *over], log, timeout=a.minutes * 60)
+    train_s = time.time() - t0
+    ckpts = sorted(os.listdir(os.path.join(run_dir, "checkpoints")))
+    ckpt = os.path.join(run_dir, "checkpoints", [c for c in ckpts if c.endswith(".pt")][-1])
+    run(py + ["eval", "--checkpoint", ckpt, "--device", a.device, "--out", os.path.join(a.work, f"{a.row}_eval.json")],
+        log)
+    shutil.copy(os.path.join(a.work, f"{a.row}_eval.json"), os.path.join(a.out, "eval.json"))
+    summary = {"row": a.row, "train_exit": rc, "train_seconds": train_s, "checkpoint": os.path.basename(ckpt),
+               "overrides": a.overrides}
+    import torch
+
+    from focusgs_warp.eval.compare import save_compare
+    from focusgs_warp.train.run import model_from_checkpoint, open_dataset
+
+    model, rcfg, _ = model_from_checkpoint(ckpt, device=a.device)
+    sample = open_dataset(rcfg.data, "test")[0].to(a.device)
+    with torch.no_grad():
+        save_compare(model(sample), sample, os.path.join(a.out, "compare.png"))
+    if a.bf16_check:
+        summary["bf16"] = bf16_check(ckpt, a.device, 4)
+    if not a.no_weights:
+        summary["weights"] = [os.path.basename(x) for x in export_weights(ckpt, a.out)]
+    shutil.copy(os.path.join(run_dir, "metrics.jsonl"), os.path.join(a.out, "metrics.jsonl"))
+    with open(os.path.join(a.out, "eval.json")) as f:
+        ev = json.load(f)
+    summary["eval"] = {k: ev.get(k) for k in ("all", "novel", "counts", "latency_ms", "mask")}
+    with open(os.path.join(a.out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
