@@ -175,18 +175,34 @@ def sample_multiview(feature_maps, uvn: torch.Tensor, weights: torch.Tensor) -> 
         weights: [Q, V, L, P, G]; channel c belongs to group c // (C // G).
 
     Returns: [Q, C].
+
+    Only the (query, view) pairs with a non-zero weight are read: a query near an occlusion boundary sees
+    1-2 of the 6 surround views, so reading every view (and permuting a [V, C, Q, P] tensor for one
+    einsum, as an earlier version did) did ~3x the work and memory. Skipping exactly-zero weights changes
+    no value; the gradient with respect to such a weight itself is left 0 (it is not read), which changes
+    nothing upstream of :func:`masked_joint_softmax`, whose gradient at a zero weight is w (g - sum w g) = 0.
+    Costs two host syncs.
     """
     Q, V, L, P, G = weights.shape
+    C = feature_maps[0].shape[1]
     # Points far outside carry zero weight; bounding the grid keeps grid_sample's index maths finite
     # (|grid| >= 2 reads only zero padding, so bounding it changes no value or gradient).
     grid = (2.0 * uvn - 1.0).clamp(-2.0, 2.0)
-    out = None
-    C = feature_maps[0].shape[1]
+    active = (weights.detach() != 0).flatten(2).any(-1)  # [Q, V]
+    view_of_pair, query_of_pair = active.T.nonzero(as_tuple=True)  # view-major
+    per_view = query_of_pair.split(torch.bincount(view_of_pair, minlength=V).tolist())
+    out = feature_maps[0].new_zeros(Q, G, C // G).to(torch.result_type(feature_maps[0], weights))
     for level, fmap in enumerate(feature_maps):
-        sampled = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        sampled = sampled.reshape(V, G, C // G, Q, P)
-        part = torch.einsum("vgcqp,qvpg->qgc", sampled, weights[:, :, level])
-        out = part if out is None else out + part
+        for v, queries in enumerate(per_view):
+            n = queries.numel()
+            if n == 0:
+                continue
+            sampled = F.grid_sample(fmap[v:v + 1], grid[v, queries][None], mode="bilinear", padding_mode="zeros",
+                                    align_corners=False)[0].reshape(G, C // G, n, P)
+            w = weights[queries, v, level].permute(2, 0, 1)[:, None]  # [G, 1, n, P]
+            out = out.index_add(0, queries, (sampled * w).sum(-1).permute(2, 0, 1))
+    if query_of_pair.numel() == 0:  # nothing seen: keep the inputs in the graph (zero gradients, not None)
+        out = out + 0.0 * (grid.sum() + weights.sum() + sum(f.sum() for f in feature_maps))
     return out.reshape(Q, C)
 
 

@@ -226,3 +226,39 @@ def test_value_channels_projection():
     with pytest.raises(ValueError, match=r"feature_maps\[0\]"):
         MultiViewDeformableAttention(cfg)(feats.float(), means.float(), scales.float(), quats.float(),
                                           [projected.float()], Ks.float(), vm.float(), image_size=IMAGE)
+
+
+def test_sample_multiview_equals_the_dense_read_values_and_gradients(device):
+    """The pair-sparse read equals reading every (view, level, point) and weighting it (the dense formula),
+    values and gradients of maps, coordinates and weights, with most (query, view) pairs at weight 0."""
+    torch.manual_seed(3)
+    V, Q, P, G, C, L = 3, 7, 4, 2, 6, 2
+    maps = [torch.randn(V, C, 5 + l, 9, dtype=torch.float64, device=device, requires_grad=True) for l in range(L)]
+    uvn = (torch.rand(V, Q, P, 2, dtype=torch.float64, device=device) * 1.4 - 0.2).requires_grad_(True)
+    w = torch.rand(Q, V, L, P, G, dtype=torch.float64, device=device)
+    w = (w * (torch.rand(Q, V, 1, 1, 1, device=device) < 0.4)).requires_grad_(True)  # ~60 % of pairs unseen
+
+    def dense(maps, uvn, w):
+        grid = (2.0 * uvn - 1.0).clamp(-2.0, 2.0)
+        out = 0
+        for l, fmap in enumerate(maps):
+            s = torch.nn.functional.grid_sample(fmap, grid, align_corners=False)  # [V, C, Q, P]
+            s = s.reshape(V, G, C // G, Q, P)
+            out = out + (s * w[:, :, l].permute(1, 3, 0, 2)[:, :, None]).sum((0, 4))  # [G, C/G, Q]
+        return out.permute(2, 0, 1).reshape(Q, C)
+
+    got, ref = sample_multiview(maps, uvn, w), dense(maps, uvn, w)
+    torch.testing.assert_close(got, ref)
+    cot = torch.randn_like(ref)
+    g1 = torch.autograd.grad((got * cot).sum(), [*maps, uvn, w])
+    g2 = torch.autograd.grad((ref * cot).sum(), [*maps, uvn, w])
+    for a, b in zip(g1[:-1], g2[:-1]):
+        torch.testing.assert_close(a, b)
+    seen = w.detach() != 0  # a weight that is exactly 0 is not read, so its own gradient is not formed ...
+    torch.testing.assert_close(g1[-1][seen], g2[-1][seen])
+    # ... which changes nothing upstream: through the masked softmax such weights get no gradient either way
+    logits = torch.randn(Q, V, L, P, G, dtype=torch.float64, device=device, requires_grad=True)
+    mask = (w.detach() != 0).expand_as(logits)
+    outs = [f(maps, uvn, masked_joint_softmax(logits, mask)) for f in (sample_multiview, dense)]
+    ga, gb = (torch.autograd.grad((o * cot).sum(), logits)[0] for o in outs)
+    torch.testing.assert_close(ga, gb)
