@@ -8,9 +8,11 @@
    schedule is ``trainer.max_steps``: choose it so the run ends inside the budget, then SIGTERM never fires).
 3. ``focusgs eval`` on the test split (fixed bins of streets training never sees), fp32; with ``--bf16-check``
    also the PSNR between fp32 and bf16 renders of the same bins.
-4. Into ``--out`` (at most 8 files, what one call can send back): eval.json, summary.json, metrics.jsonl, compare.png (novel views of test bin 0: GT | render | depth |
-   where G_comp acts), train.log, and the weights (fp16, weights only, with the run config) as
-   ``weights.pt`` or, above 15 MiB, ``weights.pt.part00``, ``part01``, ... (``cat`` them back together).
+4. Into ``--out`` (few files: one GPU call sends back at most 8): summary.json (the eval JSON, the run, the last
+   logged training scalars), compare.png (novel views of test bin 0: GT | render | depth | where G_comp acts),
+   and unless ``--no-weights`` the weights (fp16, weights only, with the run config) as ``weights.pt`` or,
+   above 15 MiB, ``weights.pt.part00``, ``part01``, ... (``cat`` them back together). The training log stays
+   in ``--work`` unless ``--log`` copies it.
 """
 
 from __future__ import annotations
@@ -93,10 +95,12 @@ def main() -> int:
     p.add_argument("--device", default="cuda")
     p.add_argument("--bf16-check", action="store_true")
     p.add_argument("--no-weights", action="store_true", help="skip the weights export (rows that are not shipped)")
+    p.add_argument("--log", action="store_true", help="copy the training log into --out")
     p.add_argument("overrides", nargs="*")
     a = p.parse_args()
     os.makedirs(a.out, exist_ok=True)
-    log = os.path.join(a.out, "train.log")
+    os.makedirs(a.work, exist_ok=True)
+    log = os.path.join(a.work, f"{a.row}.log")
     run_dir = os.path.join(a.work, a.row)
     cfg = ["--config", f"configs/gpu/{a.row}.yaml"]
     over = [f"trainer.out_dir={run_dir}", "trainer.progress_bar=false", f"data.root={a.work}/streets", *a.overrides]
@@ -108,7 +112,7 @@ def main() -> int:
     ckpt = os.path.join(run_dir, "checkpoints", [c for c in ckpts if c.endswith(".pt")][-1])
     run(py + ["eval", "--checkpoint", ckpt, "--device", a.device, "--out", os.path.join(a.work, f"{a.row}_eval.json")],
         log)
-    shutil.copy(os.path.join(a.work, f"{a.row}_eval.json"), os.path.join(a.out, "eval.json"))
+
     summary = {"row": a.row, "train_exit": rc, "train_seconds": train_s, "checkpoint": os.path.basename(ckpt),
                "overrides": a.overrides}
     import torch
@@ -124,10 +128,13 @@ def main() -> int:
         summary["bf16"] = bf16_check(ckpt, a.device, 4)
     if not a.no_weights:
         summary["weights"] = [os.path.basename(x) for x in export_weights(ckpt, a.out)]
-    shutil.copy(os.path.join(run_dir, "metrics.jsonl"), os.path.join(a.out, "metrics.jsonl"))
-    with open(os.path.join(a.out, "eval.json")) as f:
-        ev = json.load(f)
-    summary["eval"] = {k: ev.get(k) for k in ("all", "novel", "counts", "latency_ms", "mask")}
+    with open(os.path.join(a.work, f"{a.row}_eval.json")) as f:
+        summary["eval"] = json.load(f)
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        logged = [json.loads(line) for line in f if line.strip()]
+    summary["train_log"] = logged[-40:]
+    if a.log:
+        shutil.copy(log, os.path.join(a.out, "train.log"))
     with open(os.path.join(a.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     print(json.dumps(summary, indent=1))
