@@ -61,6 +61,21 @@ def build_model(cfg):
     return FocusGS(cfg.model), init_seed
 
 
+def provenance(model, loss) -> dict:
+    """What a run really used, for its checkpoints: the backbone's initialisation and whether LPIPS is in the
+    loss (``"vgg:<path>"``, ``"off"`` by config, or ``"unavailable: <reason>"`` when dropped with a warning)."""
+    cfg = loss.config
+    if not cfg.uses_lpips:
+        lpips = "off"
+    elif loss.lpips is not None:
+        lpips = f"vgg:{cfg.vgg_weights or 'found locally'}"
+    else:
+        from focusgs_warp.eval.metrics import LpipsMetric
+
+        lpips = f"unavailable: {LpipsMetric(vgg_weights=cfg.vgg_weights).reason}"
+    return {"backbone_init": model.backbone.initialisation, "lpips": lpips}
+
+
 def main(args) -> int:
     import dataclasses
     import signal
@@ -79,9 +94,11 @@ def main(args) -> int:
     try:
         dataset = open_dataset(cfg.data, cfg.data.train_split)
         model, init_seed = build_model(cfg)
-        objective = Objective(FocusGSLoss(cfg.loss).to(info.device))
+        loss = FocusGSLoss(cfg.loss)
+        objective = Objective(loss.to(info.device))
+        extra = {"init_seed": init_seed, **provenance(model, loss)}
         trainer = Trainer(model, dataset, make_loss_fn(objective), cfg.trainer, collate_fn=list, preview_fn=preview,
-                          config_dict=to_dict(cfg), extra={"init_seed": init_seed}, dist_info=info)
+                          config_dict=to_dict(cfg), extra=extra, dist_info=info)
         result = trainer.fit(resume=args.resume)
         if result.interrupted:
             name = signal.Signals(result.stop_signal).name

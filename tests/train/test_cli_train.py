@@ -27,12 +27,38 @@ def test_two_fresh_runs_give_bitwise_equal_weights(tmp_path, tiny_dataset):
             assert main(tiny_train_args(tiny_dataset, str(tmp_path / str(offset)), "trainer.max_steps=2")) == 0
             ckpt = read_checkpoint(list_checkpoints(tmp_path / str(offset) / "checkpoints")[-1])
             assert ckpt["extra"]["init_seed"] == 0
+            assert ckpt["extra"]["backbone_init"] == "random"  # the tiny trunk trains from scratch
+            assert ckpt["extra"]["lpips"] in ("off",) or ckpt["extra"]["lpips"].startswith(("unavailable", "vgg:"))
             weights.append(ckpt["model"])
     finally:
         torch.set_num_threads(threads)
     assert weights[0].keys() == weights[1].keys()
     for key in weights[0]:
         assert torch.equal(weights[0][key], weights[1][key]), key
+
+
+def test_provenance_says_what_the_run_used(tmp_path):
+    """The checkpoint's provenance: backbone weights file vs random, and LPIPS off / dropped / used."""
+    import torchvision
+
+    from focusgs_warp.model.backbone import Backbone, BackboneConfig
+    from focusgs_warp.train.cli_train import provenance
+    from focusgs_warp.train.losses import FocusGSLoss, LossConfig
+
+    class M(torch.nn.Module):
+        def __init__(self, backbone):
+            super().__init__()
+            self.backbone = backbone
+
+    path = tmp_path / "r18.pth"
+    torch.save(torchvision.models.resnet18(weights=None).state_dict(), path)
+    with_weights = M(Backbone(BackboneConfig(name="resnet18", fpn_channels=16, weights_path=str(path))))
+    off = FocusGSLoss(LossConfig(lambda_lpips=0.0, lambda_comp_lpips=0.0))
+    assert provenance(with_weights, off) == {"backbone_init": f"weights:{path}", "lpips": "off"}
+    dropped = FocusGSLoss(LossConfig(vgg_weights=str(tmp_path / "missing_vgg.pth")))
+    random = M(Backbone(BackboneConfig(name="resnet18", fpn_channels=16, frozen_bn=False)))
+    got = provenance(random, dropped)
+    assert got["backbone_init"] == "random" and got["lpips"].startswith("unavailable: ")
 
 
 def test_another_seed_gives_other_initial_weights(tmp_path, tiny_dataset):
