@@ -51,3 +51,29 @@ def stream_scope(device: torch.device | str):
         return
     with wp.ScopedStream(wp.stream_from_torch(device)):
         yield
+
+
+def wp_view(tensor: torch.Tensor, dtype=None):
+    """Warp array sharing ``tensor``'s storage on its device, without gradient tracking.
+
+    ``dtype`` packs the last axis (``wp.vec3`` views ``[N, 3]`` as ``[N]`` vec3); None keeps the scalar type.
+    A non-contiguous input is copied first, so a tensor that a kernel writes must be contiguous (the ops
+    allocate their outputs, which always are).
+    """
+    import warp as wp
+
+    tensor = tensor.detach()
+    if not tensor.is_contiguous():
+        tensor = tensor.contiguous()
+    return wp.from_torch(tensor, dtype=dtype, requires_grad=False)
+
+
+def wp_float(dtype: torch.dtype):
+    """The Warp float type of a torch float dtype (float32 or float64)."""
+    import warp as wp
+
+    if dtype == torch.float64:
+        return wp.float64
+    if dtype == torch.float32:
+        return wp.float32
+    raise TypeError(f"expected a float32 or float64 tensor, got {dtype}")

@@ -7,15 +7,45 @@ view ``image_view[i]`` and the Gaussians ``[image_range[i].x, image_range[i].y)`
 Key layout (int64, sorted over ``32 + tile_bits + image_bits`` bits):
 ``image << (tile_bits + 32) | tile << 32 | float32_bits(depth)``; depths are >= near_plane > 0, so
 their IEEE bits sort like the numbers. The sort is stable: equal depths keep pair order.
+
+Parameter packs (integer only, so one struct serves both float types): ``RasterGrid`` (image and tile
+sizes) and ``RasterTiles`` (a grid plus each tile's run in the sorted pairs).
 """
 
-from types import SimpleNamespace
+from typing import Any
 
 import warp as wp
 
+from focusgs_warp.kernels.generic import fill_struct, overload_floats, vec
+from focusgs_warp.kernels.raster_project import RasterSplats
+
 wp.set_module_options({"enable_backward": False})
 
-TILE = 16
+TILE = 16  # tile side in pixels (a CUDA block of compositing is one tile)
+
+
+@wp.struct
+class RasterGrid:
+    """Image and tile sizes of one binning: ``n_images`` images of ``width x height`` px."""
+
+    n_images: int
+    n_gaussians: int
+    width: int
+    height: int
+    tiles_x: int
+    tiles_per_image: int
+    tile_bits: int  # slots are ``image << tile_bits | tile``
+
+
+@wp.struct
+class RasterTiles:
+    """Sorted (image, tile, depth) intersections: slot ``s`` owns ``pair_ids[tile_start[s]:tile_end[s]]``."""
+
+    grid: RasterGrid
+    tile_start: wp.array(dtype=int)
+    tile_end: wp.array(dtype=int)
+    pair_ids: wp.array(dtype=int)  # view * N + gaussian
+
 
 _FLOAT_BITS = """
 #if defined(__CUDA_ARCH__)
@@ -27,91 +57,84 @@ _FLOAT_BITS = """
 #endif
 """
 
+
 @wp.func_native(_FLOAT_BITS)
-def float_bits(x: wp.float32) -> wp.int64: ...
+def raster_float_bits(x: wp.float32) -> wp.int64: ...
 
-def _build(scalar):
-    vec2 = wp.types.vector(2, scalar)
 
-    @wp.func
-    def tile_box(m: vec2, e: vec2, width: int, height: int) -> wp.vec4i:
-        # pixels whose centre (i + 0.5) lies in [m - e, m + e], clamped to the image, as tile indices;
-        # an empty box has x0 > x1 or y0 > y1. Clamping in float first keeps huge extents finite.
-        lo_x = wp.max(m[0] - e[0] - scalar(0.5), scalar(-1.0))
-        hi_x = wp.min(m[0] + e[0] - scalar(0.5), scalar(width))
-        lo_y = wp.max(m[1] - e[1] - scalar(0.5), scalar(-1.0))
-        hi_y = wp.min(m[1] + e[1] - scalar(0.5), scalar(height))
-        x0 = wp.max(int(wp.ceil(lo_x)), 0)
-        x1 = wp.min(int(wp.floor(hi_x)), width - 1)
-        y0 = wp.max(int(wp.ceil(lo_y)), 0)
-        y1 = wp.min(int(wp.floor(hi_y)), height - 1)
-        if x0 > x1 or y0 > y1:
-            return wp.vec4i(1, 0, 1, 0)
-        return wp.vec4i(x0 // TILE, x1 // TILE, y0 // TILE, y1 // TILE)
+@wp.func
+def raster_tile_box(m: Any, e: Any, width: int, height: int) -> wp.vec4i:
+    # pixels whose centre (i + 0.5) lies in [m - e, m + e], clamped to the image, as tile indices;
+    # an empty box has x0 > x1 or y0 > y1. Clamping in float first keeps huge extents finite.
+    lo_x = wp.max(m[0] - e[0] - type(m[0])(0.5), type(m[0])(-1.0))
+    hi_x = wp.min(m[0] + e[0] - type(m[0])(0.5), type(m[0])(width))
+    lo_y = wp.max(m[1] - e[1] - type(m[0])(0.5), type(m[0])(-1.0))
+    hi_y = wp.min(m[1] + e[1] - type(m[0])(0.5), type(m[0])(height))
+    x0 = wp.max(int(wp.ceil(lo_x)), 0)
+    x1 = wp.min(int(wp.floor(hi_x)), width - 1)
+    y0 = wp.max(int(wp.ceil(lo_y)), 0)
+    y1 = wp.min(int(wp.floor(hi_y)), height - 1)
+    if x0 > x1 or y0 > y1:
+        return wp.vec4i(1, 0, 1, 0)
+    return wp.vec4i(x0 // TILE, x1 // TILE, y0 // TILE, y1 // TILE)
 
-    @wp.kernel
-    def raster_bin_count(
-        means2d: wp.array(dtype=vec2),
-        extents: wp.array(dtype=vec2),
-        image_view: wp.array(dtype=int),
-        image_range: wp.array(dtype=wp.vec2i),
-        n_gaussians: int,
-        width: int,
-        height: int,
-        # outputs
-        counts: wp.array(dtype=int),
-    ):
-        tid = wp.tid()
-        img = tid // n_gaussians
-        n = tid - img * n_gaussians
-        r = image_range[img]
-        if n < r[0] or n >= r[1]:
-            return
-        pair = image_view[img] * n_gaussians + n
-        e = extents[pair]
-        if e[0] <= scalar(0.0):
-            return
-        b = tile_box(means2d[pair], e, width, height)
-        if b[0] > b[1] or b[2] > b[3]:
-            return
-        counts[tid] = (b[1] - b[0] + 1) * (b[3] - b[2] + 1)
 
-    @wp.kernel
-    def raster_bin_emit(
-        means2d: wp.array(dtype=vec2),
-        extents: wp.array(dtype=vec2),
-        depths: wp.array(dtype=scalar),
-        image_view: wp.array(dtype=int),
-        counts: wp.array(dtype=int),
-        offsets: wp.array(dtype=int),
-        n_gaussians: int,
-        width: int,
-        height: int,
-        tiles_x: int,
-        tile_bits: int,
-        # outputs
-        keys: wp.array(dtype=wp.int64),
-        pair_ids: wp.array(dtype=int),
-    ):
-        tid = wp.tid()
-        if counts[tid] == 0:
-            return
-        img = tid // n_gaussians
-        n = tid - img * n_gaussians
-        pair = image_view[img] * n_gaussians + n
-        b = tile_box(means2d[pair], extents[pair], width, height)
-        dbits = float_bits(wp.float32(depths[pair]))
-        head = wp.int64(img) << wp.int64(tile_bits + 32)
-        j = offsets[tid]
-        for ty in range(b[2], b[3] + 1):
-            for tx in range(b[0], b[1] + 1):
-                keys[j] = head | (wp.int64(ty * tiles_x + tx) << wp.int64(32)) | dbits
-                pair_ids[j] = pair
-                j += 1
+@wp.kernel
+def raster_bin_count(
+    grid: RasterGrid,
+    splats: Any,
+    extents: wp.array(dtype=Any),
+    image_view: wp.array(dtype=int),
+    image_range: wp.array(dtype=wp.vec2i),
+    # outputs
+    counts: wp.array(dtype=int),
+):
+    """counts[image * N + n] = tiles touched by Gaussian n in image (0 when culled or outside its range)."""
+    tid = wp.tid()
+    img = tid // grid.n_gaussians
+    n = tid - img * grid.n_gaussians
+    r = image_range[img]
+    if n < r[0] or n >= r[1]:
+        return
+    pair = image_view[img] * grid.n_gaussians + n
+    e = extents[pair]
+    if e[0] <= type(e[0])(0.0):
+        return
+    b = raster_tile_box(splats.means2d[pair], e, grid.width, grid.height)
+    if b[0] > b[1] or b[2] > b[3]:
+        return
+    counts[tid] = (b[1] - b[0] + 1) * (b[3] - b[2] + 1)
 
-    return SimpleNamespace(count=raster_bin_count, emit=raster_bin_emit)
 
-KERNELS = {wp.float32: _build(wp.float32), wp.float64: _build(wp.float64)}
+@wp.kernel
+def raster_bin_emit(
+    grid: RasterGrid,
+    splats: Any,
+    extents: wp.array(dtype=Any),
+    image_view: wp.array(dtype=int),
+    counts: wp.array(dtype=int),
+    offsets: wp.array(dtype=int),
+    # outputs
+    keys: wp.array(dtype=wp.int64),
+    pair_ids: wp.array(dtype=int),
+):
+    """Write each (image, Gaussian)'s ``counts`` keys and pair ids from ``offsets`` on."""
+    tid = wp.tid()
+    if counts[tid] == 0:
+        return
+    img = tid // grid.n_gaussians
+    n = tid - img * grid.n_gaussians
+    pair = image_view[img] * grid.n_gaussians + n
+    b = raster_tile_box(splats.means2d[pair], extents[pair], grid.width, grid.height)
+    dbits = raster_float_bits(wp.float32(splats.depths[pair]))
+    head = wp.int64(img) << wp.int64(grid.tile_bits + 32)
+    j = offsets[tid]
+    for ty in range(b[2], b[3] + 1):
+        for tx in range(b[0], b[1] + 1):
+            keys[j] = head | (wp.int64(ty * grid.tiles_x + tx) << wp.int64(32)) | dbits
+            pair_ids[j] = pair
+            j += 1
+
 
 @wp.kernel
 def raster_bin_ranges(
@@ -134,6 +157,57 @@ def raster_bin_ranges(
     if j == n_isect - 1:
         tile_end[cur] = n_isect
 
+
+overload_floats(raster_bin_count, lambda s: {"splats": RasterSplats[s], "extents": wp.array(dtype=vec(2, s))})
+overload_floats(raster_bin_emit, lambda s: {"splats": RasterSplats[s], "extents": wp.array(dtype=vec(2, s))})
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Parameter packs and launchers (one per kernel: ``<kernel>_launch``)
+# ---------------------------------------------------------------------------------------------------------
 def bit_length(count: int) -> int:
     """Bits needed to store indices ``0 .. count - 1`` (at least 1)."""
     return max(1, (count - 1).bit_length())
+
+
+def raster_grid(*, n_images: int, n_gaussians: int, width: int, height: int) -> RasterGrid:
+    """``RasterGrid`` of ``n_images`` images of ``width x height`` px over ``n_gaussians`` Gaussians."""
+    tiles_x = (width + TILE - 1) // TILE
+    tiles_y = (height + TILE - 1) // TILE
+    return fill_struct(RasterGrid, n_images=int(n_images), n_gaussians=int(n_gaussians), width=int(width),
+                       height=int(height), tiles_x=tiles_x, tiles_per_image=tiles_x * tiles_y,
+                       tile_bits=bit_length(tiles_x * tiles_y))
+
+
+def raster_tiles(grid: RasterGrid, tile_start: wp.array, tile_end: wp.array, pair_ids: wp.array) -> RasterTiles:
+    """``RasterTiles`` of a grid and its sorted intersections."""
+    return fill_struct(RasterTiles, grid=grid, tile_start=tile_start, tile_end=tile_end, pair_ids=pair_ids)
+
+
+def raster_bin_count_launch(grid: RasterGrid, splats, extents: wp.array, image_view: wp.array,
+                            image_range: wp.array, counts: wp.array) -> None:
+    """Tiles touched per (image, Gaussian) into zero-initialised ``counts [I*N]``."""
+    if counts.shape[0]:
+        wp.launch(raster_bin_count, dim=counts.shape[0], inputs=[grid, splats, extents, image_view, image_range],
+                  outputs=[counts], device=counts.device)
+
+
+def raster_bin_emit_launch(grid: RasterGrid, splats, extents: wp.array, image_view: wp.array, counts: wp.array,
+                           offsets: wp.array, keys: wp.array, pair_ids: wp.array) -> None:
+    """Keys and pair ids of every intersection, at the exclusive-scan ``offsets`` of ``counts``."""
+    if counts.shape[0]:
+        wp.launch(raster_bin_emit, dim=counts.shape[0], inputs=[grid, splats, extents, image_view, counts, offsets],
+                  outputs=[keys, pair_ids], device=counts.device)
+
+
+def raster_bin_ranges_launch(keys: wp.array, n_isect: int, tile_start: wp.array, tile_end: wp.array) -> None:
+    """Each slot's run in the first ``n_isect`` sorted ``keys``; untouched slots keep their contents."""
+    if n_isect:
+        wp.launch(raster_bin_ranges, dim=n_isect, inputs=[keys, int(n_isect)], outputs=[tile_start, tile_end],
+                  device=keys.device)
+
+
+def raster_bin_sort(keys: wp.array, pair_ids: wp.array, n_isect: int, *, end_bit: int) -> None:
+    """Stable radix sort of the first ``n_isect`` (key, pair id) pairs; both arrays hold ``2 * n_isect``."""
+    if n_isect:
+        wp.utils.radix_sort_pairs(keys, pair_ids, n_isect, end_bit=end_bit)

@@ -10,259 +10,322 @@ positive definite, or its opacity is below 1/255; and when its inputs are undefi
 value, a zero quaternion, a negative scale, fx or fy <= 0, a singular view rotation), so that bad
 values never reach the binning (a NaN centre would otherwise cover every tile) and get zero gradients.
 The extent is opacity-aware and exact for the alpha >= 1/255 cut-off used by compositing: ``k = sqrt(2 ln(255 o))`` standard deviations per axis.
+
+Kernels are generic over float32 / float64 (``kernels.generic``); the parameter packs ``RasterCamera``,
+``RasterGaussians`` and ``RasterSplats`` exist once per float type (``RasterSplats[wp.float32]``).
 """
 
-from types import SimpleNamespace
+from typing import Any
 
 import warp as wp
 
+from focusgs_warp.kernels.generic import fill_struct, float_struct, mat, overload_floats, vec
+
 wp.set_module_options({"enable_backward": False})
 
-ALPHA_MIN = 1.0 / 255.0
+ALPHA_MIN = 1.0 / 255.0  # smallest alpha that is composited (also culls faint Gaussians here)
 
-def _build(scalar):
-    vec2 = wp.types.vector(2, scalar)
-    vec3 = wp.types.vector(3, scalar)
-    vec4 = wp.types.vector(4, scalar)
-    mat22 = wp.types.matrix((2, 2), scalar)
-    mat23 = wp.types.matrix((2, 3), scalar)
-    mat33 = wp.types.matrix((3, 3), scalar)
-    mat44 = wp.types.matrix((4, 4), scalar)
+RasterCamera = float_struct("RasterCamera", __name__, lambda s: {
+    "viewmats": wp.array(dtype=mat(4, 4, s)),  # [V] world-to-camera
+    "Ks": wp.array(dtype=mat(3, 3, s)),  # [V] intrinsics, pixels
+    "width": int,
+    "height": int,
+    "near": s,  # metres
+    "far": s,
+    "eps2d": s,  # px^2 added to the 2D covariance
+})
+RasterGaussians = float_struct("RasterGaussians", __name__, lambda s: {
+    "means": wp.array(dtype=vec(3, s)),  # [N] world metres
+    "quats": wp.array(dtype=vec(4, s)),  # [N] wxyz, not necessarily normalised
+    "scales": wp.array(dtype=vec(3, s)),  # [N] linear
+    "opacities": wp.array(dtype=s),  # [N] post-sigmoid
+})
+RasterSplats = float_struct("RasterSplats", __name__, lambda s: {
+    "means2d": wp.array(dtype=vec(2, s)),  # [V*N] pixels
+    "conics": wp.array(dtype=vec(3, s)),  # [V*N] upper triangle of the inverse 2D covariance
+    "depths": wp.array(dtype=s),  # [V*N] camera z, metres
+})
 
-    @wp.func
-    def quat_to_rotmat(q: vec4) -> mat33:
-        # q = (w, x, y, z), already normalised
-        w = q[0]
-        x = q[1]
-        y = q[2]
-        z = q[3]
-        one = scalar(1.0)
-        two = scalar(2.0)
-        return mat33(
-            one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
-            two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
-            two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y),
-        )
 
-    @wp.func
-    def view_rotation(m: mat44) -> mat33:
-        return mat33(m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2], m[2, 0], m[2, 1], m[2, 2])
+@wp.func
+def raster_quat_to_rotmat(q: Any):
+    # q = (w, x, y, z), already normalised
+    w = q[0]
+    x = q[1]
+    y = q[2]
+    z = q[3]
+    one = type(w)(1.0)
+    two = type(w)(2.0)
+    return wp.matrix(
+        one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
+        two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
+        two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y), shape=(3, 3),
+    )
 
-    @wp.func
-    def clip_limits(K: mat33, width: int, height: int) -> vec4:
-        # (lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg) on x/z and y/z, as gsplat's persp_proj
+
+@wp.func
+def raster_view_rotation(m: Any):
+    return wp.matrix(m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2], m[2, 0], m[2, 1], m[2, 2], shape=(3, 3))
+
+
+@wp.func
+def raster_to_camera(m: Any, x: Any):
+    """Camera-frame point of world point ``x`` under world-to-camera ``m``."""
+    return raster_view_rotation(m) * x + wp.vector(m[0, 3], m[1, 3], m[2, 3])
+
+
+@wp.func
+def raster_clip_limits(K: Any, width: int, height: int):
+    # (lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg) on x/z and y/z, as gsplat's persp_proj
+    fx = K[0, 0]
+    fy = K[1, 1]
+    cx = K[0, 2]
+    cy = K[1, 2]
+    w = type(fx)(width)
+    h = type(fx)(height)
+    tan_x = type(fx)(0.5) * w / fx
+    tan_y = type(fx)(0.5) * h / fy
+    return wp.vector(
+        (w - cx) / fx + type(fx)(0.3) * tan_x,
+        cx / fx + type(fx)(0.3) * tan_x,
+        (h - cy) / fy + type(fx)(0.3) * tan_y,
+        cy / fy + type(fx)(0.3) * tan_y,
+    )
+
+
+@wp.func
+def raster_jacobian(K: Any, p: Any, lim: Any):
+    fx = K[0, 0]
+    fy = K[1, 1]
+    zero = type(fx)(0.0)
+    rz = type(fx)(1.0) / p[2]
+    tx = p[2] * wp.min(lim[0], wp.max(-lim[1], p[0] * rz))
+    ty = p[2] * wp.min(lim[2], wp.max(-lim[3], p[1] * rz))
+    return wp.matrix(fx * rz, zero, -fx * tx * rz * rz, zero, fy * rz, -fy * ty * rz * rz, shape=(2, 3))
+
+
+@wp.func
+def raster_cov2d(J: Any, cov_c: Any, eps2d: Any):
+    """2D covariance ``J cov_c J^T + eps2d I``."""
+    zero = type(eps2d)(0.0)
+    return J * cov_c * wp.transpose(J) + wp.matrix(eps2d, zero, zero, eps2d, shape=(2, 2))
+
+
+@wp.func
+def raster_cov_camera(W: Any, M: Any):
+    """Camera-frame 3D covariance ``W (M M^T) W^T``."""
+    return W * (M * wp.transpose(M)) * wp.transpose(W)
+
+
+@wp.func
+def raster_rotmat_to_quat_vjp(q: Any, g: Any):
+    # d/dq of <g, R(q)> for q = (w, x, y, z)
+    w = q[0]
+    x = q[1]
+    y = q[2]
+    z = q[3]
+    two = type(w)(2.0)
+    four = type(w)(4.0)
+    gw = two * (-z * g[0, 1] + y * g[0, 2] + z * g[1, 0] - x * g[1, 2] - y * g[2, 0] + x * g[2, 1])
+    gx = two * (y * g[0, 1] + z * g[0, 2] + y * g[1, 0] - w * g[1, 2] + z * g[2, 0] + w * g[2, 1])
+    gx = gx - four * x * (g[1, 1] + g[2, 2])
+    gy = two * (x * g[0, 1] + w * g[0, 2] + x * g[1, 0] + z * g[1, 2] - w * g[2, 0] + z * g[2, 1])
+    gy = gy - four * y * (g[0, 0] + g[2, 2])
+    gz = two * (-w * g[0, 1] + x * g[0, 2] + w * g[1, 0] + y * g[1, 2] + x * g[2, 0] + y * g[2, 1])
+    gz = gz - four * z * (g[0, 0] + g[1, 1])
+    return wp.vector(gw, gx, gy, gz)
+
+
+@wp.func
+def raster_quat_normalize_vjp(qraw: Any, q: Any, g: Any):
+    return (g - q * wp.dot(q, g)) / wp.length(qraw)
+
+
+@wp.func
+def raster_inputs_defined(qraw: Any, s3: Any, K: Any, W: Any) -> bool:
+    """False for a zero / non-finite quaternion, a negative or non-finite scale, fx or fy <= 0, a singular W."""
+    zero = type(K[0, 0])(0.0)
+    if not (wp.dot(qraw, qraw) > zero) or not wp.isfinite(qraw) or not wp.isfinite(s3):
+        return False
+    if not (s3[0] >= zero and s3[1] >= zero and s3[2] >= zero):
+        return False
+    if not (K[0, 0] > zero and K[1, 1] > zero) or not wp.isfinite(K):
+        return False
+    return wp.abs(wp.determinant(W)) > type(zero)(1.0e-6)
+
+
+@wp.kernel
+def raster_project_fwd(
+    cam: Any,
+    gaussians: Any,
+    # outputs
+    splats: Any,
+    extents: wp.array(dtype=Any),
+):
+    pair = wp.tid()
+    n_gaussians = gaussians.means.shape[0]
+    v = pair // n_gaussians
+    n = pair - v * n_gaussians
+    vm = cam.viewmats[v]
+    W = raster_view_rotation(vm)
+    p = raster_to_camera(vm, gaussians.means[n])
+    splats.depths[pair] = p[2]
+    o = gaussians.opacities[n]
+    # NaN fails every comparison, so "not (o >= min)" also culls a NaN opacity
+    if not (p[2] >= cam.near and p[2] <= cam.far and o >= type(o)(ALPHA_MIN)) or not wp.isfinite(p):
+        return
+    qraw = gaussians.quats[n]
+    s3 = gaussians.scales[n]
+    K = cam.Ks[v]
+    # undefined inputs are culled, not rendered (the validating path rejects them instead)
+    if not raster_inputs_defined(qraw, s3, K, W):
+        return
+    M = raster_quat_to_rotmat(wp.normalize(qraw)) * wp.diag(s3)
+    J = raster_jacobian(K, p, raster_clip_limits(K, cam.width, cam.height))
+    cov = raster_cov2d(J, raster_cov_camera(W, M), cam.eps2d)
+    det = cov[0, 0] * cov[1, 1] - cov[0, 1] * cov[1, 0]
+    if not (det > type(o)(0.0)):
+        return
+    rz = type(o)(1.0) / p[2]
+    m2 = wp.vector(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
+    k = wp.sqrt(type(o)(2.0) * wp.log(type(o)(255.0) * o))
+    e2 = wp.vector(k * wp.sqrt(cov[0, 0]), k * wp.sqrt(cov[1, 1]))
+    if not (wp.isfinite(m2) and wp.isfinite(e2)):
+        return
+    splats.means2d[pair] = m2
+    splats.conics[pair] = wp.vector(cov[1, 1] / det, -cov[0, 1] / det, cov[0, 0] / det)
+    extents[pair] = e2
+
+
+@wp.func
+def raster_jacobian_vjp(K: Any, p: Any, lim: Any, adj_J: Any):
+    """Cotangent of the camera point ``p`` from the Jacobian's cotangent ``adj_J`` (clamps included)."""
+    fx = K[0, 0]
+    fy = K[1, 1]
+    rz = type(fx)(1.0) / p[2]
+    rz2 = rz * rz
+    rz3 = rz2 * rz
+    tx = p[2] * wp.min(lim[0], wp.max(-lim[1], p[0] * rz))
+    ty = p[2] * wp.min(lim[2], wp.max(-lim[3], p[1] * rz))
+    ax = type(fx)(0.0)
+    ay = type(fx)(0.0)
+    az = -fx * rz2 * adj_J[0, 0] - fy * rz2 * adj_J[1, 1]
+    az = az + type(fx)(2.0) * fx * tx * rz3 * adj_J[0, 2] + type(fx)(2.0) * fy * ty * rz3 * adj_J[1, 2]
+    xr = p[0] * rz
+    if xr <= lim[0] and xr >= -lim[1]:
+        ax = -fx * rz2 * adj_J[0, 2]
+    else:
+        az = az - fx * rz3 * adj_J[0, 2] * tx
+    yr = p[1] * rz
+    if yr <= lim[2] and yr >= -lim[3]:
+        ay = -fy * rz2 * adj_J[1, 2]
+    else:
+        az = az - fy * rz3 * adj_J[1, 2] * ty
+    return wp.vector(ax, ay, az)
+
+
+@wp.kernel
+def raster_project_bwd(
+    cam: Any,
+    gaussians: Any,
+    extents: wp.array(dtype=Any),
+    adj_splats: Any,
+    # outputs
+    adj_means: wp.array(dtype=Any),
+    adj_quats: wp.array(dtype=Any),
+    adj_scales: wp.array(dtype=Any),
+):
+    pair = wp.tid()
+    n_gaussians = gaussians.means.shape[0]
+    v = pair // n_gaussians
+    n = pair - v * n_gaussians
+    vm = cam.viewmats[v]
+    W = raster_view_rotation(vm)
+    p = raster_to_camera(vm, gaussians.means[n])
+    zero = type(p[0])(0.0)
+    # depth is an output for every pair (culled ones included)
+    adj_p = wp.vector(zero, zero, adj_splats.depths[pair])
+    if extents[pair][0] > zero:
+        K = cam.Ks[v]
         fx = K[0, 0]
         fy = K[1, 1]
-        cx = K[0, 2]
-        cy = K[1, 2]
-        w = scalar(width)
-        h = scalar(height)
-        tan_x = scalar(0.5) * w / fx
-        tan_y = scalar(0.5) * h / fy
-        return vec4(
-            (w - cx) / fx + scalar(0.3) * tan_x,
-            cx / fx + scalar(0.3) * tan_x,
-            (h - cy) / fy + scalar(0.3) * tan_y,
-            cy / fy + scalar(0.3) * tan_y,
-        )
-
-    @wp.func
-    def jacobian(K: mat33, p: vec3, lim: vec4) -> mat23:
-        fx = K[0, 0]
-        fy = K[1, 1]
-        rz = scalar(1.0) / p[2]
-        tx = p[2] * wp.min(lim[0], wp.max(-lim[1], p[0] * rz))
-        ty = p[2] * wp.min(lim[2], wp.max(-lim[3], p[1] * rz))
-        return mat23(fx * rz, scalar(0.0), -fx * tx * rz * rz, scalar(0.0), fy * rz, -fy * ty * rz * rz)
-
-    @wp.func
-    def rotmat_to_quat_vjp(q: vec4, g: mat33) -> vec4:
-        # d/dq of <g, R(q)> for q = (w, x, y, z)
-        w = q[0]
-        x = q[1]
-        y = q[2]
-        z = q[3]
-        two = scalar(2.0)
-        four = scalar(4.0)
-        gw = two * (-z * g[0, 1] + y * g[0, 2] + z * g[1, 0] - x * g[1, 2] - y * g[2, 0] + x * g[2, 1])
-        gx = two * (y * g[0, 1] + z * g[0, 2] + y * g[1, 0] - w * g[1, 2] + z * g[2, 0] + w * g[2, 1])
-        gx = gx - four * x * (g[1, 1] + g[2, 2])
-        gy = two * (x * g[0, 1] + w * g[0, 2] + x * g[1, 0] + z * g[1, 2] - w * g[2, 0] + z * g[2, 1])
-        gy = gy - four * y * (g[0, 0] + g[2, 2])
-        gz = two * (-w * g[0, 1] + x * g[0, 2] + w * g[1, 0] + y * g[1, 2] + x * g[2, 0] + y * g[2, 1])
-        gz = gz - four * z * (g[0, 0] + g[1, 1])
-        return vec4(gw, gx, gy, gz)
-
-    @wp.func
-    def quat_normalize_vjp(qraw: vec4, q: vec4, g: vec4) -> vec4:
-        return (g - q * wp.dot(q, g)) / wp.length(qraw)
-
-    @wp.kernel
-    def raster_project_fwd(
-        means: wp.array(dtype=vec3),
-        quats: wp.array(dtype=vec4),
-        scales: wp.array(dtype=vec3),
-        opacities: wp.array(dtype=scalar),
-        viewmats: wp.array(dtype=mat44),
-        Ks: wp.array(dtype=mat33),
-        n_gaussians: int,
-        width: int,
-        height: int,
-        near: scalar,
-        far: scalar,
-        eps2d: scalar,
-        # outputs
-        means2d: wp.array(dtype=vec2),
-        conics: wp.array(dtype=vec3),
-        depths: wp.array(dtype=scalar),
-        extents: wp.array(dtype=vec2),
-    ):
-        pair = wp.tid()
-        v = pair // n_gaussians
-        n = pair - v * n_gaussians
-        vm = viewmats[v]
-        W = view_rotation(vm)
-        p = W * means[n] + vec3(vm[0, 3], vm[1, 3], vm[2, 3])
-        depths[pair] = p[2]
-        o = opacities[n]
-        # NaN fails every comparison, so "not (o >= min)" also culls a NaN opacity
-        if not (p[2] >= near and p[2] <= far and o >= scalar(ALPHA_MIN)) or not wp.isfinite(p):
-            return
-        qraw = quats[n]
-        s3 = scales[n]
-        K = Ks[v]
-        # undefined inputs are culled, not rendered: zero / non-finite quaternion, negative or non-finite
-        # scale, fx or fy <= 0, a singular view rotation (the validating path rejects them instead)
-        if not (wp.dot(qraw, qraw) > scalar(0.0)) or not wp.isfinite(qraw) or not wp.isfinite(s3):
-            return
-        if not (s3[0] >= scalar(0.0) and s3[1] >= scalar(0.0) and s3[2] >= scalar(0.0)):
-            return
-        if not (K[0, 0] > scalar(0.0) and K[1, 1] > scalar(0.0)) or not wp.isfinite(K):
-            return
-        if not (wp.abs(wp.determinant(W)) > scalar(1.0e-6)):
-            return
+        lim = raster_clip_limits(K, cam.width, cam.height)
+        qraw = gaussians.quats[n]
         q = wp.normalize(qraw)
-        M = quat_to_rotmat(q) * wp.diag(s3)
-        cov_c = W * (M * wp.transpose(M)) * wp.transpose(W)
-        J = jacobian(K, p, clip_limits(K, width, height))
-        cov = J * cov_c * wp.transpose(J) + mat22(eps2d, scalar(0.0), scalar(0.0), eps2d)
+        R = raster_quat_to_rotmat(q)
+        s = gaussians.scales[n]
+        M = R * wp.diag(s)
+        cov_c = raster_cov_camera(W, M)
+        J = raster_jacobian(K, p, lim)
+        cov = raster_cov2d(J, cov_c, cam.eps2d)
         det = cov[0, 0] * cov[1, 1] - cov[0, 1] * cov[1, 0]
-        if not (det > scalar(0.0)):
-            return
-        rz = scalar(1.0) / p[2]
-        m2 = vec2(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
-        k = wp.sqrt(scalar(2.0) * wp.log(scalar(255.0) * o))
-        e2 = vec2(k * wp.sqrt(cov[0, 0]), k * wp.sqrt(cov[1, 1]))
-        if not (wp.isfinite(m2) and wp.isfinite(e2)):
-            return
-        means2d[pair] = m2
-        conics[pair] = vec3(cov[1, 1] / det, -cov[0, 1] / det, cov[0, 0] / det)
-        extents[pair] = e2
+        conic = wp.matrix(cov[1, 1] / det, -cov[0, 1] / det, -cov[1, 0] / det, cov[0, 0] / det, shape=(2, 2))
+        g = adj_splats.conics[pair]
+        half = type(zero)(0.5)
+        adj_conic = wp.matrix(g[0], half * g[1], half * g[1], g[2], shape=(2, 2))
+        adj_cov = -(conic * adj_conic * conic)
+        # mean2d = (fx x / z + cx, fy y / z + cy)
+        rz = type(zero)(1.0) / p[2]
+        rz2 = rz * rz
+        gm = adj_splats.means2d[pair]
+        adj_p = adj_p + wp.vector(fx * rz * gm[0], fy * rz * gm[1], -(fx * p[0] * gm[0] + fy * p[1] * gm[1]) * rz2)
+        # cov = J cov_c J^T
+        adj_J = adj_cov * J * wp.transpose(cov_c) + wp.transpose(adj_cov) * J * cov_c
+        adj_cov_c = wp.transpose(J) * adj_cov * J
+        adj_p = adj_p + raster_jacobian_vjp(K, p, lim, adj_J)
+        # cov_c = W Sigma W^T, Sigma = M M^T, M = R S
+        adj_sigma = wp.transpose(W) * adj_cov_c * W
+        adj_M = (adj_sigma + wp.transpose(adj_sigma)) * M
+        adj_R = adj_M * wp.diag(s)
+        RtM = wp.transpose(R) * adj_M
+        wp.atomic_add(adj_scales, n, wp.vector(RtM[0, 0], RtM[1, 1], RtM[2, 2]))
+        wp.atomic_add(adj_quats, n, raster_quat_normalize_vjp(qraw, q, raster_rotmat_to_quat_vjp(q, adj_R)))
+    wp.atomic_add(adj_means, n, wp.transpose(W) * adj_p)
 
-    @wp.kernel
-    def raster_project_bwd(
-        means: wp.array(dtype=vec3),
-        quats: wp.array(dtype=vec4),
-        scales: wp.array(dtype=vec3),
-        viewmats: wp.array(dtype=mat44),
-        Ks: wp.array(dtype=mat33),
-        extents: wp.array(dtype=vec2),
-        adj_means2d: wp.array(dtype=vec2),
-        adj_conics: wp.array(dtype=vec3),
-        adj_depths: wp.array(dtype=scalar),
-        n_gaussians: int,
-        width: int,
-        height: int,
-        eps2d: scalar,
-        # outputs
-        adj_means: wp.array(dtype=vec3),
-        adj_quats: wp.array(dtype=vec4),
-        adj_scales: wp.array(dtype=vec3),
-    ):
-        pair = wp.tid()
-        v = pair // n_gaussians
-        n = pair - v * n_gaussians
-        vm = viewmats[v]
-        W = view_rotation(vm)
-        p = W * means[n] + vec3(vm[0, 3], vm[1, 3], vm[2, 3])
-        # depth is an output for every pair (culled ones included)
-        adj_p = vec3(scalar(0.0), scalar(0.0), adj_depths[pair])
-        if extents[pair][0] > scalar(0.0):
-            K = Ks[v]
-            fx = K[0, 0]
-            fy = K[1, 1]
-            lim = clip_limits(K, width, height)
-            qraw = quats[n]
-            q = wp.normalize(qraw)
-            R = quat_to_rotmat(q)
-            s = scales[n]
-            M = R * wp.diag(s)
-            cov_c = W * (M * wp.transpose(M)) * wp.transpose(W)
-            J = jacobian(K, p, lim)
-            cov = J * cov_c * wp.transpose(J) + mat22(eps2d, scalar(0.0), scalar(0.0), eps2d)
-            det = cov[0, 0] * cov[1, 1] - cov[0, 1] * cov[1, 0]
-            conic = mat22(cov[1, 1] / det, -cov[0, 1] / det, -cov[1, 0] / det, cov[0, 0] / det)
-            g = adj_conics[pair]
-            half = scalar(0.5)
-            adj_conic = mat22(g[0], half * g[1], half * g[1], g[2])
-            adj_cov = -(conic * adj_conic * conic)
-            # mean2d = (fx x / z + cx, fy y / z + cy)
-            rz = scalar(1.0) / p[2]
-            rz2 = rz * rz
-            rz3 = rz2 * rz
-            gm = adj_means2d[pair]
-            adj_p = adj_p + vec3(fx * rz * gm[0], fy * rz * gm[1], -(fx * p[0] * gm[0] + fy * p[1] * gm[1]) * rz2)
-            # cov = J cov_c J^T
-            adj_J = adj_cov * J * wp.transpose(cov_c) + wp.transpose(adj_cov) * J * cov_c
-            adj_cov_c = wp.transpose(J) * adj_cov * J
-            tx = p[2] * wp.min(lim[0], wp.max(-lim[1], p[0] * rz))
-            ty = p[2] * wp.min(lim[2], wp.max(-lim[3], p[1] * rz))
-            ax = scalar(0.0)
-            ay = scalar(0.0)
-            az = -fx * rz2 * adj_J[0, 0] - fy * rz2 * adj_J[1, 1]
-            az = az + scalar(2.0) * fx * tx * rz3 * adj_J[0, 2] + scalar(2.0) * fy * ty * rz3 * adj_J[1, 2]
-            xr = p[0] * rz
-            if xr <= lim[0] and xr >= -lim[1]:
-                ax = -fx * rz2 * adj_J[0, 2]
-            else:
-                az = az - fx * rz3 * adj_J[0, 2] * tx
-            yr = p[1] * rz
-            if yr <= lim[2] and yr >= -lim[3]:
-                ay = -fy * rz2 * adj_J[1, 2]
-            else:
-                az = az - fy * rz3 * adj_J[1, 2] * ty
-            adj_p = adj_p + vec3(ax, ay, az)
-            # cov_c = W Sigma W^T, Sigma = M M^T, M = R S
-            adj_sigma = wp.transpose(W) * adj_cov_c * W
-            adj_M = (adj_sigma + wp.transpose(adj_sigma)) * M
-            adj_R = adj_M * wp.diag(s)
-            RtM = wp.transpose(R) * adj_M
-            wp.atomic_add(adj_scales, n, vec3(RtM[0, 0], RtM[1, 1], RtM[2, 2]))
-            wp.atomic_add(adj_quats, n, quat_normalize_vjp(qraw, q, rotmat_to_quat_vjp(q, adj_R)))
-        wp.atomic_add(adj_means, n, wp.transpose(W) * adj_p)
 
-    return SimpleNamespace(fwd=raster_project_fwd, bwd=raster_project_bwd, vec2=vec2, vec3=vec3, vec4=vec4,
-                           mat33=mat33, mat44=mat44)
+overload_floats(raster_project_fwd, lambda s: {
+    "cam": RasterCamera[s], "gaussians": RasterGaussians[s], "splats": RasterSplats[s],
+    "extents": wp.array(dtype=vec(2, s))})
+overload_floats(raster_project_bwd, lambda s: {
+    "cam": RasterCamera[s], "gaussians": RasterGaussians[s], "extents": wp.array(dtype=vec(2, s)),
+    "adj_splats": RasterSplats[s], "adj_means": wp.array(dtype=vec(3, s)),
+    "adj_quats": wp.array(dtype=vec(4, s)), "adj_scales": wp.array(dtype=vec(3, s))})
 
-KERNELS = {wp.float32: _build(wp.float32), wp.float64: _build(wp.float64)}
 
-def raster_project(means, quats, scales, opacities, viewmats, Ks, width, height, near, far, eps2d,
-                   means2d, conics, depths, extents, *, device):
-    """Launch the projection for every (view, Gaussian) pair; outputs must be zero-initialised."""
-    n = means.shape[0]
-    v = viewmats.shape[0]
-    k = KERNELS[means.dtype._wp_scalar_type_]
-    wp.launch(k.fwd, dim=v * n, device=device,
-              inputs=[means, quats, scales, opacities, viewmats, Ks, n, width, height, near, far, eps2d],
-              outputs=[means2d, conics, depths, extents])
+# ---------------------------------------------------------------------------------------------------------
+# Parameter packs and launchers (one per kernel: ``<kernel>_launch``); arrays on one device, contiguous
+# ---------------------------------------------------------------------------------------------------------
+def raster_camera(viewmats: wp.array, Ks: wp.array, *, width: int, height: int, near: float, far: float,
+                  eps2d: float):
+    """``RasterCamera`` of ``viewmats [V] mat44`` and ``Ks [V] mat33`` (their float type), image ``width x height``."""
+    s = viewmats.dtype._wp_scalar_type_
+    return fill_struct(RasterCamera[s], viewmats=viewmats, Ks=Ks, width=int(width), height=int(height),
+                       near=s(near), far=s(far), eps2d=s(eps2d))
 
-def raster_project_backward(means, quats, scales, viewmats, Ks, extents, adj_means2d, adj_conics, adj_depths,
-                            width, height, eps2d, adj_means, adj_quats, adj_scales, *, device):
-    """Accumulate the projection's vector-Jacobian product into zero-initialised adjoint arrays."""
-    n = means.shape[0]
-    v = viewmats.shape[0]
-    k = KERNELS[means.dtype._wp_scalar_type_]
-    wp.launch(k.bwd, dim=v * n, device=device,
-              inputs=[means, quats, scales, viewmats, Ks, extents, adj_means2d, adj_conics, adj_depths,
-                      n, width, height, eps2d],
-              outputs=[adj_means, adj_quats, adj_scales])
+
+def raster_gaussians(means: wp.array, quats: wp.array, scales: wp.array, opacities: wp.array):
+    """``RasterGaussians`` of ``means [N] vec3``, ``quats [N] vec4``, ``scales [N] vec3``, ``opacities [N]``."""
+    s = means.dtype._wp_scalar_type_
+    return fill_struct(RasterGaussians[s], means=means, quats=quats, scales=scales, opacities=opacities)
+
+
+def raster_splats(means2d: wp.array, conics: wp.array, depths: wp.array):
+    """``RasterSplats`` of ``means2d [V*N] vec2``, ``conics [V*N] vec3``, ``depths [V*N]`` (or their cotangents)."""
+    return fill_struct(RasterSplats[depths.dtype], means2d=means2d, conics=conics, depths=depths)
+
+
+def raster_project_fwd_launch(cam, gaussians, splats, extents: wp.array) -> None:
+    """Project every (view, Gaussian) pair into ``splats`` / ``extents`` [V*N] (zero-initialised)."""
+    dim = cam.viewmats.shape[0] * gaussians.means.shape[0]
+    if dim:
+        wp.launch(raster_project_fwd, dim=dim, inputs=[cam, gaussians], outputs=[splats, extents],
+                  device=extents.device)
+
+
+def raster_project_bwd_launch(cam, gaussians, extents: wp.array, adj_splats, adj_means: wp.array,
+                              adj_quats: wp.array, adj_scales: wp.array) -> None:
+    """Accumulate the projection's vector-Jacobian product into zero-initialised ``adj_*`` [N] arrays."""
+    dim = cam.viewmats.shape[0] * gaussians.means.shape[0]
+    if dim:
+        wp.launch(raster_project_bwd, dim=dim, inputs=[cam, gaussians, extents, adj_splats],
+                  outputs=[adj_means, adj_quats, adj_scales], device=adj_means.device)
