@@ -11,7 +11,7 @@ Notation: ``M`` voxels, ``KK = K^3`` offsets, ``nbr [M, KK]`` int32 (-1 = missin
   ``(m, c_out)``);
 - input gradient: ``adj_x[n] = sum_k weight[k] adj_y[nbr[n, KK-1-k]]``, the transposed map is the mirrored
   offset. Re-indexing ``j = KK-1-k`` turns it into the *forward* kernel with ``weight_t[j] =
-  weight[KK-1-j]^T`` (flip offsets, swap channels) on the same ``nbr``, so :func:`conv_input_grad` reuses it;
+  weight[KK-1-j]^T`` (flip offsets, swap channels) on the same ``nbr``, so the op reuses the forward launcher;
 - weight gradient: ``adj_w[k] = sum_m x[nbr[m, k]] adj_y[m]^T``: per-chunk partial sums over rows, then a
   fixed-order reduction over chunks (deterministic on CUDA, no atomics);
 - bias gradient: ``adj_b = sum_m adj_y[m]``.
@@ -19,13 +19,19 @@ Notation: ``M`` voxels, ``KK = K^3`` offsets, ``nbr [M, KK]`` int32 (-1 = missin
 Two implementations of the forward / input-gradient / weight-gradient GEMMs, equal up to float rounding:
 
 - SIMT (``sparse_conv_fwd``, ``sparse_conv_bwd_weight_partial``): portable scalar loops, any channel count;
-- tiled (``tile_fwd_kernel``, ``tile_wgrad_kernel``): a block owns ``tm`` output rows (or one weight-gradient
+- tiled (``sparse_conv_tile_fwd``, ``sparse_conv_tile_wgrad``): a block owns ``tm`` output rows (or one weight-gradient
   chunk), gathers ``[tm, ck]`` input tiles through ``nbr_t[k]`` with ``wp.tile_load_indexed`` (index -1 reads
   zero) and accumulates ``wp.tile_matmul`` into a ``[tm, C_out]`` tile (cuBLASDx on CUDA, scalar GEMM on CPU,
   where it still runs ~3-5x faster than the SIMT loops). Needs channel counts divisible by 8.
 
-Pooling (duplicate rule of the op): queries sharing a voxel are mean-pooled into it (:func:`segment_reduce`)
-and voxel outputs are gathered back to the queries (:func:`gather_rows`); each is the other's adjoint.
+Pooling (duplicate rule of the op): queries sharing a voxel are mean-pooled into it (:func:`sparse_conv_segment_reduce`)
+and voxel outputs are gathered back to the queries (:func:`sparse_conv_gather`); each is the other's adjoint.
+The index arrays of that pooling travel together as the ``SparsePooling`` struct.
+
+Launchers: one per kernel, ``<kernel>_launch`` (caller-allocated outputs); :func:`sparse_conv_weight_grad` is
+the one pipeline (partial sums + reduction). The tiled kernels are the documented exception to module-level
+kernels (docs/kernels.md): their tile shapes are compile-time constants, so a cached factory named like the
+kernel makes one per (tile sizes, channels, dtype).
 """
 
 from __future__ import annotations
@@ -35,9 +41,10 @@ from typing import Any
 
 import warp as wp
 
+from focusgs_warp.kernels.generic import fill_struct, overload_floats
+
 wp.set_module_options({"enable_backward": False})
 
-FLOAT_TYPES = (wp.float32, wp.float64)
 _WEIGHT_CHUNK_ROWS = 2048  # rows per partial sum of the weight gradient
 
 
@@ -104,21 +111,29 @@ def sparse_conv_bwd_bias(adj_y: wp.array2d(dtype=Any), adj_bias: wp.array(dtype=
     adj_bias[co] = acc
 
 
+@wp.struct
+class SparsePooling:
+    """Rows (queries) grouped by segment (voxel): segment ``v`` owns ``sorted_rows[segment_start[v]:segment_start[v+1]]``."""
+
+    sorted_rows: wp.array(dtype=wp.int32)  # [R]
+    segment_start: wp.array(dtype=wp.int32)  # [S + 1]
+    row_to_segment: wp.array(dtype=wp.int32)  # [R]
+
+
 @wp.kernel
 def sparse_conv_segment_reduce(
     x: wp.array2d(dtype=Any),
-    sorted_rows: wp.array(dtype=wp.int32),
-    segment_start: wp.array(dtype=wp.int32),
+    pooling: SparsePooling,
     mean: int,
     out: wp.array2d(dtype=Any),
 ):
     """out[v, c] = sum (or mean) of x[sorted_rows[i], c] over i in [segment_start[v], segment_start[v+1])."""
     v, c = wp.tid()
-    start = segment_start[v]
-    end = segment_start[v + 1]
+    start = pooling.segment_start[v]
+    end = pooling.segment_start[v + 1]
     acc = out.dtype(0.0)
     for i in range(start, end):
-        acc += x[sorted_rows[i], c]
+        acc += x[pooling.sorted_rows[i], c]
     if mean != 0 and end > start:
         acc = acc / out.dtype(end - start)
     out[v, c] = acc
@@ -127,17 +142,16 @@ def sparse_conv_segment_reduce(
 @wp.kernel
 def sparse_conv_gather(
     x: wp.array2d(dtype=Any),
-    row_to_segment: wp.array(dtype=wp.int32),
-    segment_start: wp.array(dtype=wp.int32),
+    pooling: SparsePooling,
     mean: int,
     out: wp.array2d(dtype=Any),
 ):
     """out[q, c] = x[v, c] (divided by the size of segment v when ``mean``), v = row_to_segment[q]."""
     q, c = wp.tid()
-    v = row_to_segment[q]
+    v = pooling.row_to_segment[q]
     val = x[v, c]
     if mean != 0:
-        val = val / out.dtype(segment_start[v + 1] - segment_start[v])
+        val = val / out.dtype(pooling.segment_start[v + 1] - pooling.segment_start[v])
     out[q, c] = val
 
 
@@ -148,7 +162,7 @@ def sparse_conv_gather(
 # factory. Each gets module="unique" so that a new channel count compiles one small module instead of
 # re-hashing (and recompiling) this file's module.
 @functools.lru_cache(maxsize=None)
-def tile_fwd_kernel(tm: int, ck: int, c_in: int, c_out: int, dtype):
+def sparse_conv_tile_fwd(tm: int, ck: int, c_in: int, c_out: int, dtype):
     """y[rows of block i] = bias + sum_k gather(x, nbr_t[k]) @ weight[k], K-chunks of ``ck`` input channels."""
     chunks = c_in // ck
 
@@ -170,7 +184,7 @@ def tile_fwd_kernel(tm: int, ck: int, c_in: int, c_out: int, dtype):
 
 
 @functools.lru_cache(maxsize=None)
-def tile_wgrad_kernel(tm: int, ck: int, chunk_rows: int, c_out: int, dtype):
+def sparse_conv_tile_wgrad(tm: int, ck: int, chunk_rows: int, c_out: int, dtype):
     """partial[s, k, c*ck:(c+1)*ck, :] = sum over row tiles of chunk s of gather(x, nbr_t[k])^T @ adj_y."""
 
     def body(x: wp.array2d(dtype=dtype), adj_y: wp.array2d(dtype=dtype), nbr_t: wp.array2d(dtype=wp.int32),
@@ -204,96 +218,105 @@ def _block_dim(device) -> int:
     return 128 if wp.get_device(device).is_cuda else 1
 
 
-def conv_forward_tiled(x: wp.array, nbr_t: wp.array, weight: wp.array, bias2d: wp.array, y: wp.array) -> None:
-    """Tiled version of :func:`conv_forward`; ``nbr_t [KK, M]`` = nbr transposed, ``bias2d [1, C_out]``."""
-    m, c_in, c_out = x.shape[0], x.shape[1], y.shape[1]
-    if m == 0 or c_out == 0:
-        return
-    tm, ck = tile_shape(c_in, x.dtype)
-    kernel = tile_fwd_kernel(tm, ck, c_in, c_out, x.dtype)
-    wp.launch_tiled(kernel, dim=[(m + tm - 1) // tm], inputs=[x, nbr_t, weight, bias2d], outputs=[y],
-                    block_dim=_block_dim(x.device), device=x.device)
+def _a(s, ndim: int = 1):
+    return wp.array(dtype=s, ndim=ndim)
 
 
-def conv_weight_grad_tiled(x: wp.array, adj_y: wp.array, nbr_t: wp.array, adj_weight: wp.array) -> None:
-    """Tiled version of :func:`conv_weight_grad` (same fixed-order chunk reduction)."""
-    kk, c_in, c_out = adj_weight.shape
-    m = nbr_t.shape[1]
-    if m == 0:
-        adj_weight.zero_()
-        return
-    tm, ck = tile_shape(c_in, x.dtype)
-    chunks = (m + _WEIGHT_CHUNK_ROWS - 1) // _WEIGHT_CHUNK_ROWS
-    partial = wp.empty((chunks, kk, c_in, c_out), dtype=x.dtype, device=x.device)
-    kernel = tile_wgrad_kernel(tm, ck, _WEIGHT_CHUNK_ROWS, c_out, x.dtype)
-    wp.launch_tiled(kernel, dim=[chunks, kk, c_in // ck], inputs=[x, adj_y, nbr_t], outputs=[partial],
-                    block_dim=_block_dim(x.device), device=x.device)
-    wp.launch(sparse_conv_bwd_weight_reduce, dim=adj_weight.shape, inputs=[partial], outputs=[adj_weight],
-              device=x.device)
-
-
-def _register_overloads() -> None:
-    for t in FLOAT_TYPES:
-        a1, a2, a3, a4 = (wp.array(dtype=t), wp.array2d(dtype=t), wp.array3d(dtype=t), wp.array4d(dtype=t))
-        wp.overload(sparse_conv_fwd, {"x": a2, "weight": a3, "bias": a1, "y": a2})
-        wp.overload(sparse_conv_bwd_weight_partial, {"x": a2, "adj_y": a2, "partial": a4})
-        wp.overload(sparse_conv_bwd_weight_reduce, {"partial": a4, "adj_weight": a3})
-        wp.overload(sparse_conv_bwd_bias, {"adj_y": a2, "adj_bias": a1})
-        wp.overload(sparse_conv_segment_reduce, {"x": a2, "out": a2})
-        wp.overload(sparse_conv_gather, {"x": a2, "out": a2})
-
-
-_register_overloads()
+overload_floats(sparse_conv_fwd, lambda s: {"x": _a(s, 2), "weight": _a(s, 3), "bias": _a(s), "y": _a(s, 2)})
+overload_floats(sparse_conv_bwd_weight_partial, lambda s: {"x": _a(s, 2), "adj_y": _a(s, 2), "partial": _a(s, 4)})
+overload_floats(sparse_conv_bwd_weight_reduce, lambda s: {"partial": _a(s, 4), "adj_weight": _a(s, 3)})
+overload_floats(sparse_conv_bwd_bias, lambda s: {"adj_y": _a(s, 2), "adj_bias": _a(s)})
+overload_floats(sparse_conv_segment_reduce, lambda s: {"x": _a(s, 2), "out": _a(s, 2)})
+overload_floats(sparse_conv_gather, lambda s: {"x": _a(s, 2), "out": _a(s, 2)})
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Launchers: caller allocates outputs (any contents) on the inputs' device; all arrays contiguous.
+# Launchers (one per kernel, ``<kernel>_launch``): caller allocates outputs on the inputs' device; contiguous.
 # ---------------------------------------------------------------------------------------------------------
-def conv_forward(x: wp.array, nbr: wp.array, weight: wp.array, bias: wp.array | None, y: wp.array) -> None:
-    """y [M, C_out] = submanifold conv of x [M, C_in] with weight [KK, C_in, C_out] and optional bias [C_out]."""
+def sparse_pooling(sorted_rows: wp.array, segment_start: wp.array, row_to_segment: wp.array) -> SparsePooling:
+    """``SparsePooling`` of the CSR grouping of R rows into S segments (int32 arrays)."""
+    return fill_struct(SparsePooling, sorted_rows=sorted_rows, segment_start=segment_start,
+                       row_to_segment=row_to_segment)
+
+
+def sparse_conv_fwd_launch(x: wp.array, nbr: wp.array, weight: wp.array, bias: wp.array | None,
+                           y: wp.array) -> None:
+    """y [M, C_out] = submanifold conv of x [M, C_in] with weight [KK, C_in, C_out] and optional bias [C_out].
+
+    The input gradient is this launch too: ``adj_x`` from ``adj_y`` with ``weight_t[j] = weight[KK-1-j]^T``.
+    """
+    has_bias = int(bias is not None)
     if bias is None:
         bias = wp.zeros(1, dtype=x.dtype, device=x.device)
-        has_bias = 0
-    else:
-        has_bias = 1
     if y.shape[0] and y.shape[1]:
         wp.launch(sparse_conv_fwd, dim=y.shape, inputs=[x, nbr, weight, bias, has_bias], outputs=[y], device=x.device)
 
 
-def conv_input_grad(adj_y: wp.array, nbr: wp.array, weight_t: wp.array, adj_x: wp.array) -> None:
-    """adj_x [M, C_in] from adj_y [M, C_out]; ``weight_t[j] = weight[KK-1-j]^T`` ([KK, C_out, C_in])."""
-    conv_forward(adj_y, nbr, weight_t, None, adj_x)
+def sparse_conv_bwd_weight_partial_launch(x: wp.array, adj_y: wp.array, nbr: wp.array, chunk_rows: int,
+                                          partial: wp.array) -> None:
+    """partial [S, KK, C_in, C_out]: the weight gradient of each chunk of ``chunk_rows`` rows."""
+    wp.launch(sparse_conv_bwd_weight_partial, dim=partial.shape, inputs=[x, adj_y, nbr, int(chunk_rows)],
+              outputs=[partial], device=x.device)
 
 
-def conv_weight_grad(x: wp.array, adj_y: wp.array, nbr: wp.array, adj_weight: wp.array) -> None:
-    """adj_weight [KK, C_in, C_out] = sum_m x[nbr[m, k]] adj_y[m]^T (deterministic chunked reduction)."""
-    m = nbr.shape[0]
+def sparse_conv_bwd_weight_reduce_launch(partial: wp.array, adj_weight: wp.array) -> None:
+    """adj_weight [KK, C_in, C_out] = sum of ``partial`` over chunks, in chunk order."""
+    wp.launch(sparse_conv_bwd_weight_reduce, dim=adj_weight.shape, inputs=[partial], outputs=[adj_weight],
+              device=partial.device)
+
+
+def sparse_conv_bwd_bias_launch(adj_y: wp.array, adj_bias: wp.array) -> None:
+    """adj_bias [C_out] = column sums of adj_y [M, C_out]."""
+    wp.launch(sparse_conv_bwd_bias, dim=adj_bias.shape[0], inputs=[adj_y], outputs=[adj_bias], device=adj_y.device)
+
+
+def sparse_conv_segment_reduce_launch(x: wp.array, pooling: SparsePooling, out: wp.array, *, mean: bool) -> None:
+    """out [S, C] = per-segment sum or mean of the rows of x [R, C]."""
+    if out.shape[0] and out.shape[1]:
+        wp.launch(sparse_conv_segment_reduce, dim=out.shape, inputs=[x, pooling, int(mean)], outputs=[out],
+                  device=x.device)
+
+
+def sparse_conv_gather_launch(x: wp.array, pooling: SparsePooling, out: wp.array, *, mean: bool) -> None:
+    """out [R, C] = x[row_to_segment] (divided by the segment size when ``mean``); adjoint of segment_reduce."""
+    if out.shape[0] and out.shape[1]:
+        wp.launch(sparse_conv_gather, dim=out.shape, inputs=[x, pooling, int(mean)], outputs=[out], device=x.device)
+
+
+def sparse_conv_tile_fwd_launch(x: wp.array, nbr_t: wp.array, weight: wp.array, bias2d: wp.array,
+                                y: wp.array) -> None:
+    """Tiled :func:`sparse_conv_fwd_launch`; ``nbr_t [KK, M]`` = nbr transposed, ``bias2d [1, C_out]``."""
+    m, c_in, c_out = x.shape[0], x.shape[1], y.shape[1]
+    if m == 0 or c_out == 0:
+        return
+    tm, ck = tile_shape(c_in, x.dtype)
+    kernel = sparse_conv_tile_fwd(tm, ck, c_in, c_out, x.dtype)
+    wp.launch_tiled(kernel, dim=[(m + tm - 1) // tm], inputs=[x, nbr_t, weight, bias2d], outputs=[y],
+                    block_dim=_block_dim(x.device), device=x.device)
+
+
+def sparse_conv_tile_wgrad_launch(x: wp.array, adj_y: wp.array, nbr_t: wp.array, chunk_rows: int,
+                                  partial: wp.array) -> None:
+    """Tiled :func:`sparse_conv_bwd_weight_partial_launch` (``nbr_t [KK, M]``)."""
+    tm, ck = tile_shape(x.shape[1], x.dtype)
+    kernel = sparse_conv_tile_wgrad(tm, ck, int(chunk_rows), partial.shape[3], x.dtype)
+    wp.launch_tiled(kernel, dim=[partial.shape[0], partial.shape[1], x.shape[1] // ck], inputs=[x, adj_y, nbr_t],
+                    outputs=[partial], block_dim=_block_dim(x.device), device=x.device)
+
+
+def sparse_conv_weight_grad(x: wp.array, adj_y: wp.array, nbr: wp.array, adj_weight: wp.array, *,
+                            tiled: bool) -> None:
+    """adj_weight [KK, C_in, C_out] = sum_m x[nbr[m, k]] adj_y[m]^T (chunked partial sums, fixed-order reduce).
+
+    ``nbr`` is ``[M, KK]``, or its transpose ``[KK, M]`` when ``tiled``.
+    """
     kk, c_in, c_out = adj_weight.shape
+    m = nbr.shape[1] if tiled else nbr.shape[0]
     if m == 0:
         adj_weight.zero_()
         return
     chunks = (m + _WEIGHT_CHUNK_ROWS - 1) // _WEIGHT_CHUNK_ROWS
     partial = wp.empty((chunks, kk, c_in, c_out), dtype=x.dtype, device=x.device)
-    wp.launch(sparse_conv_bwd_weight_partial, dim=partial.shape, inputs=[x, adj_y, nbr, _WEIGHT_CHUNK_ROWS],
-              outputs=[partial], device=x.device)
-    wp.launch(sparse_conv_bwd_weight_reduce, dim=adj_weight.shape, inputs=[partial], outputs=[adj_weight],
-              device=x.device)
-
-
-def conv_bias_grad(adj_y: wp.array, adj_bias: wp.array) -> None:
-    """adj_bias [C_out] = column sums of adj_y [M, C_out]."""
-    wp.launch(sparse_conv_bwd_bias, dim=adj_bias.shape[0], inputs=[adj_y], outputs=[adj_bias], device=adj_y.device)
-
-
-def segment_reduce(x: wp.array, sorted_rows: wp.array, segment_start: wp.array, out: wp.array, *, mean: bool) -> None:
-    """out [S, C] = per-segment sum or mean of rows of x [R, C] (CSR ``segment_start`` [S+1] over ``sorted_rows``)."""
-    if out.shape[0] and out.shape[1]:
-        wp.launch(sparse_conv_segment_reduce, dim=out.shape, inputs=[x, sorted_rows, segment_start, int(mean)],
-                  outputs=[out], device=x.device)
-
-
-def gather_rows(x: wp.array, row_to_segment: wp.array, segment_start: wp.array, out: wp.array, *, mean: bool) -> None:
-    """out [R, C] = x[row_to_segment] (divided by the segment size when ``mean``); adjoint of segment_reduce."""
-    if out.shape[0] and out.shape[1]:
-        wp.launch(sparse_conv_gather, dim=out.shape, inputs=[x, row_to_segment, segment_start, int(mean)],
-                  outputs=[out], device=x.device)
+    partial_launch = sparse_conv_tile_wgrad_launch if tiled else sparse_conv_bwd_weight_partial_launch
+    partial_launch(x, adj_y, nbr, _WEIGHT_CHUNK_ROWS, partial)
+    sparse_conv_bwd_weight_reduce_launch(partial, adj_weight)

@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from focusgs_warp.kernels.generic import fill_struct
+
 wp.set_module_options({"enable_backward": False})
 
 COORD_BITS = 21
@@ -41,6 +43,15 @@ _BIAS = wp.constant(1 << (COORD_BITS - 1))
 _MASK21 = wp.constant((1 << COORD_BITS) - 1)
 _CMIN = wp.constant(COORD_MIN)
 _CMAX = wp.constant(COORD_MAX)
+
+
+@wp.struct
+class SparseHashTable:
+    """Open-addressing int64 -> int32 map on one device: ``keys`` (EMPTY_KEY where free) and ``values``, both of
+    a power-of-two length ``capacity``."""
+
+    keys: wp.array(dtype=wp.int64)
+    values: wp.array(dtype=wp.int32)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -85,16 +96,16 @@ def sparse_hash(key: wp.int64) -> wp.int64:
 
 
 @wp.func
-def sparse_hash_find(key: wp.int64, table_keys: wp.array(dtype=wp.int64), table_values: wp.array(dtype=wp.int32)) -> wp.int32:
+def sparse_hash_find(key: wp.int64, table: SparseHashTable) -> wp.int32:
     """Value stored for ``key``, or -1 when absent (at most ``capacity`` probes)."""
-    capacity = table_keys.shape[0]
+    capacity = table.keys.shape[0]
     mask = wp.int64(capacity - 1)
     slot = sparse_hash(key) & mask
     result = wp.int32(-1)
     for _probe in range(capacity):
-        k = table_keys[wp.int32(slot)]
+        k = table.keys[wp.int32(slot)]
         if k == key:
-            result = table_values[wp.int32(slot)]
+            result = table.values[wp.int32(slot)]
             break
         if k == wp.int64(EMPTY_KEY):
             break
@@ -195,21 +206,21 @@ def sparse_unique_scatter(
 def sparse_hash_insert(
     keys: wp.array(dtype=wp.int64),
     values: wp.array(dtype=wp.int32),
-    table_keys: wp.array(dtype=wp.int64),
-    table_values: wp.array(dtype=wp.int32),
+    # outputs
+    table: SparseHashTable,
     overflow: wp.array(dtype=wp.int32),
 ):
     """Insert distinct keys (CAS claim, linear probing); a key already present gets its value overwritten."""
     i = wp.tid()
     key = keys[i]
-    capacity = table_keys.shape[0]
+    capacity = table.keys.shape[0]
     mask = wp.int64(capacity - 1)
     slot = sparse_hash(key) & mask
     done = bool(False)
     for _probe in range(capacity):
-        prev = wp.atomic_cas(table_keys, wp.int32(slot), wp.int64(EMPTY_KEY), key)
+        prev = wp.atomic_cas(table.keys, wp.int32(slot), wp.int64(EMPTY_KEY), key)
         if prev == wp.int64(EMPTY_KEY) or prev == key:
-            table_values[wp.int32(slot)] = values[i]
+            table.values[wp.int32(slot)] = values[i]
             done = True
             break
         slot = (slot + wp.int64(1)) & mask
@@ -220,21 +231,21 @@ def sparse_hash_insert(
 @wp.kernel
 def sparse_hash_lookup(
     keys: wp.array(dtype=wp.int64),
-    table_keys: wp.array(dtype=wp.int64),
-    table_values: wp.array(dtype=wp.int32),
+    table: SparseHashTable,
+    # outputs
     values: wp.array(dtype=wp.int32),
 ):
     """values[i] = stored value of keys[i], or -1."""
     i = wp.tid()
-    values[i] = sparse_hash_find(keys[i], table_keys, table_values)
+    values[i] = sparse_hash_find(keys[i], table)
 
 
 @wp.kernel
 def sparse_neighbours(
     coords: wp.array(dtype=wp.vec3i),
     kernel_size: int,
-    table_keys: wp.array(dtype=wp.int64),
-    table_values: wp.array(dtype=wp.int32),
+    table: SparseHashTable,
+    # outputs
     nbr: wp.array2d(dtype=wp.int32),
 ):
     """Half-offset submanifold map: thread (m, k), k <= K^3 // 2, fills nbr[m, k] and its mirror entry.
@@ -251,34 +262,87 @@ def sparse_neighbours(
     c = coords[m] + sparse_offset(k, kernel_size)
     if not sparse_in_range(c):
         return
-    u = sparse_hash_find(sparse_pack_key(c), table_keys, table_values)
+    u = sparse_hash_find(sparse_pack_key(c), table)
     if u >= 0:
         nbr[m, k] = u
         nbr[u, kk - 1 - k] = m
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Launchers (wp.array in, wp.array out)
+# Launchers (one per kernel, ``<kernel>_launch``; caller-allocated outputs, no host sync)
 # ---------------------------------------------------------------------------------------------------------
+def sparse_voxelize_launch(positions, origin, voxel_size: float, coords, keys, out_of_range) -> None:
+    """Voxel coords and keys of ``positions [Q] vec3d``; out-of-range rows counted into ``out_of_range[0]``."""
+    if positions.shape[0]:
+        wp.launch(sparse_voxelize, dim=positions.shape[0], inputs=[positions, wp.vec3d(*origin), float(voxel_size)],
+                  outputs=[coords, keys, out_of_range], device=positions.device)
+
+
+def sparse_pack_coords_launch(coords, keys, out_of_range) -> None:
+    """Keys of ``coords [Q] vec3i``; out-of-range rows counted into ``out_of_range[0]``."""
+    if coords.shape[0]:
+        wp.launch(sparse_pack_coords, dim=coords.shape[0], inputs=[coords], outputs=[keys, out_of_range],
+                  device=coords.device)
+
+
+def sparse_iota_launch(out) -> None:
+    """out[i] = i."""
+    if out.shape[0]:
+        wp.launch(sparse_iota, dim=out.shape[0], outputs=[out], device=out.device)
+
+
+def sparse_mark_heads_launch(sorted_keys, heads) -> None:
+    """heads[i] = 1 where a run of equal sorted keys starts, else 0."""
+    if sorted_keys.shape[0]:
+        wp.launch(sparse_mark_heads, dim=sorted_keys.shape[0], inputs=[sorted_keys], outputs=[heads],
+                  device=sorted_keys.device)
+
+
+def sparse_unique_scatter_launch(sorted_keys, sorted_rows, rank, unique_keys, unique_coords, voxel_start,
+                                 row_to_voxel) -> None:
+    """Unique keys / coords, CSR ``voxel_start`` and ``row_to_voxel`` from the inclusive ``rank`` of the heads."""
+    if sorted_keys.shape[0]:
+        wp.launch(sparse_unique_scatter, dim=sorted_keys.shape[0], inputs=[sorted_keys, sorted_rows, rank],
+                  outputs=[unique_keys, unique_coords, voxel_start, row_to_voxel], device=sorted_keys.device)
+
+
+def sparse_hash_insert_launch(keys, values, table: SparseHashTable, overflow) -> None:
+    """Insert ``keys[i] -> values[i]``; keys that find no slot are counted into ``overflow[0]``."""
+    if keys.shape[0]:
+        wp.launch(sparse_hash_insert, dim=keys.shape[0], inputs=[keys, values], outputs=[table, overflow],
+                  device=keys.device)
+
+
+def sparse_hash_lookup_launch(keys, table: SparseHashTable, values) -> None:
+    """values[i] = stored value of keys[i], or -1."""
+    if keys.shape[0]:
+        wp.launch(sparse_hash_lookup, dim=keys.shape[0], inputs=[keys, table], outputs=[values], device=keys.device)
+
+
+def sparse_neighbours_launch(coords, kernel_size: int, table: SparseHashTable, nbr) -> None:
+    """Fill ``nbr [M, K^3]`` (pre-filled with -1) from the voxel ids stored in ``table``."""
+    if coords.shape[0]:
+        wp.launch(sparse_neighbours, dim=(coords.shape[0], kernel_size ** 3 // 2 + 1),
+                  inputs=[coords, int(kernel_size), table], outputs=[nbr], device=coords.device)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Pipelines (allocate, launch, scan / sort; may sync the host for a count); named for what they return
+# ---------------------------------------------------------------------------------------------------------
+def sparse_hash_table(keys: wp.array, values: wp.array) -> SparseHashTable:
+    """``SparseHashTable`` view of existing ``keys [T]`` int64 and ``values [T]`` int32 arrays."""
+    return fill_struct(SparseHashTable, keys=keys, values=values)
+
+
+
+
 def table_capacity(count: int, *, max_load: float = 0.5) -> int:
     """Smallest power of two >= count / max_load (at least 16)."""
     need = max(16, int(np.ceil(max(count, 1) / max_load)))
     return 1 << (need - 1).bit_length()
 
 
-@dataclass
-class HashTable:
-    """Open-addressing int64 -> int32 map on one device (``keys`` EMPTY_KEY where free)."""
-
-    keys: wp.array
-    values: wp.array
-
-    @property
-    def capacity(self) -> int:
-        return self.keys.shape[0]
-
-
-def hash_table_build(keys: wp.array, values: wp.array, *, capacity: int) -> HashTable:
+def hash_table_build(keys: wp.array, values: wp.array, *, capacity: int) -> SparseHashTable:
     """Table of ``capacity`` (a power of two) slots holding ``keys[i] -> values[i]`` (keys distinct, >= 0).
 
     Raises RuntimeError if the table overflows (more keys than slots).
@@ -286,23 +350,20 @@ def hash_table_build(keys: wp.array, values: wp.array, *, capacity: int) -> Hash
     if capacity <= 0 or capacity & (capacity - 1):
         raise ValueError(f"capacity: expected a positive power of two, got {capacity}")
     device = keys.device
-    table = HashTable(wp.full(capacity, EMPTY_KEY, dtype=wp.int64, device=device),
-                      wp.zeros(capacity, dtype=wp.int32, device=device))
+    table = sparse_hash_table(wp.full(capacity, EMPTY_KEY, dtype=wp.int64, device=device),
+                              wp.zeros(capacity, dtype=wp.int32, device=device))
     overflow = wp.zeros(1, dtype=wp.int32, device=device)
     if keys.shape[0]:
-        wp.launch(sparse_hash_insert, dim=keys.shape[0], inputs=[keys, values],
-                  outputs=[table.keys, table.values, overflow], device=device)
+        sparse_hash_insert_launch(keys, values, table, overflow)
         if int(overflow.numpy()[0]):
             raise RuntimeError(f"hash table overflow: {keys.shape[0]} keys do not fit {capacity} slots")
     return table
 
 
-def hash_table_lookup(table: HashTable, keys: wp.array) -> wp.array:
+def hash_table_lookup(table: SparseHashTable, keys: wp.array) -> wp.array:
     """int32 values of ``keys`` (-1 where absent)."""
     out = wp.empty(keys.shape[0], dtype=wp.int32, device=keys.device)
-    if keys.shape[0]:
-        wp.launch(sparse_hash_lookup, dim=keys.shape[0], inputs=[keys, table.keys, table.values],
-                  outputs=[out], device=keys.device)
+    sparse_hash_lookup_launch(keys, table, out)
     return out
 
 
@@ -313,9 +374,7 @@ def voxelize(positions: wp.array, *, origin, voxel_size: float) -> tuple[wp.arra
     coords = wp.empty(q, dtype=wp.vec3i, device=device)
     keys = wp.empty(q, dtype=wp.int64, device=device)
     bad = wp.zeros(1, dtype=wp.int32, device=device)
-    if q:
-        wp.launch(sparse_voxelize, dim=q, inputs=[positions, wp.vec3d(*origin), float(voxel_size)],
-                  outputs=[coords, keys, bad], device=device)
+    sparse_voxelize_launch(positions, origin, voxel_size, coords, keys, bad)
     return coords, keys, int(bad.numpy()[0]) if q else 0
 
 
@@ -323,8 +382,7 @@ def pack_coords(coords: wp.array) -> tuple[wp.array, int]:
     """Keys (int64) of integer coords (vec3i) and the number of out-of-range rows."""
     keys = wp.empty(coords.shape[0], dtype=wp.int64, device=coords.device)
     bad = wp.zeros(1, dtype=wp.int32, device=coords.device)
-    if coords.shape[0]:
-        wp.launch(sparse_pack_coords, dim=coords.shape[0], inputs=[coords], outputs=[keys, bad], device=coords.device)
+    sparse_pack_coords_launch(coords, keys, bad)
     return keys, int(bad.numpy()[0]) if coords.shape[0] else 0
 
 
@@ -358,30 +416,28 @@ def unique_voxels(keys: wp.array) -> UniqueVoxels:
     sort_keys = wp.empty(2 * q, dtype=wp.int64, device=device)
     sort_rows = wp.empty(2 * q, dtype=wp.int32, device=device)
     wp.copy(sort_keys, keys, count=q)
-    wp.launch(sparse_iota, dim=q, outputs=[sort_rows], device=device)
+    sparse_iota_launch(sort_rows[:q])
     wp.utils.radix_sort_pairs(sort_keys, sort_rows, q, end_bit=KEY_BITS)
     sorted_keys, sorted_rows = sort_keys[:q], sort_rows[:q]
     heads = wp.empty(q, dtype=wp.int32, device=device)
     rank = wp.empty(q, dtype=wp.int32, device=device)
-    wp.launch(sparse_mark_heads, dim=q, inputs=[sorted_keys], outputs=[heads], device=device)
+    sparse_mark_heads_launch(sorted_keys, heads)
     wp.utils.array_scan(heads, rank, inclusive=True)
     m = int(rank[q - 1:q].numpy()[0])
     out = UniqueVoxels(wp.empty(m, dtype=wp.int64, device=device), wp.empty(m, dtype=wp.vec3i, device=device),
                        wp.empty(m + 1, dtype=wp.int32, device=device), wp.clone(sorted_rows),
                        wp.empty(q, dtype=wp.int32, device=device))
-    wp.launch(sparse_unique_scatter, dim=q, inputs=[sorted_keys, sorted_rows, rank],
-              outputs=[out.keys, out.coords, out.voxel_start, out.row_to_voxel], device=device)
+    sparse_unique_scatter_launch(sorted_keys, sorted_rows, rank, out.keys, out.coords, out.voxel_start,
+                                 out.row_to_voxel)
     return out
 
 
-def neighbour_table(coords: wp.array, table: HashTable, *, kernel_size: int) -> wp.array:
+def neighbour_table(coords: wp.array, table: SparseHashTable, *, kernel_size: int) -> wp.array:
     """nbr [M, K^3] int32 of voxels ``coords`` [M] vec3i stored in ``table`` (values = voxel ids), -1 missing."""
     if kernel_size < 1 or kernel_size % 2 == 0:
         raise ValueError(f"kernel_size: expected an odd int >= 1, got {kernel_size}")
     m = coords.shape[0]
     kk = kernel_size ** 3
     nbr = wp.full((m, kk), -1, dtype=wp.int32, device=coords.device)
-    if m:
-        wp.launch(sparse_neighbours, dim=(m, kk // 2 + 1), inputs=[coords, kernel_size, table.keys, table.values],
-                  outputs=[nbr], device=coords.device)
+    sparse_neighbours_launch(coords, kernel_size, table, nbr)
     return nbr

@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
-from focusgs_warp.runtime import init, stream_scope
+from focusgs_warp.runtime import init, stream_scope, wp_view
 
 _FLOATS = (torch.float32, torch.float64)
 
@@ -81,8 +81,8 @@ class VoxelGeometry:
 
             init()
             with stream_scope(self.device):
-                table = sg.HashTable(_wp(self.table_keys), _wp(self.table_values))
-                coords = wp.from_torch(self.coords.contiguous(), dtype=wp.vec3i, requires_grad=False)
+                table = sg.sparse_hash_table(wp_view(self.table_keys), wp_view(self.table_values))
+                coords = wp_view(self.coords, wp.vec3i)
                 nbr = sg.neighbour_table(coords, table, kernel_size=kernel_size)
                 self.neighbours[kernel_size] = wp.to_torch(nbr, requires_grad=False)
         return self.neighbours[kernel_size]
@@ -92,12 +92,6 @@ class VoxelGeometry:
         if kernel_size not in self.neighbours_t:
             self.neighbours_t[kernel_size] = self.nbr(kernel_size).t().contiguous()
         return self.neighbours_t[kernel_size]
-
-
-def _wp(t: torch.Tensor):
-    import warp as wp
-
-    return wp.from_torch(t.detach().contiguous(), requires_grad=False)
 
 
 def _check_kernel_size(kernel_size) -> int:
@@ -143,7 +137,7 @@ def build_voxel_geometry(
     sizes = [_check_kernel_size(k) for k in kernel_sizes]
     init()
     with stream_scope(positions.device):
-        pos = wp.from_torch(positions.detach().to(torch.float64).contiguous(), dtype=wp.vec3d, requires_grad=False)
+        pos = wp_view(positions.to(torch.float64), wp.vec3d)
         _coords, keys, bad = sg.voxelize(pos, origin=origin, voxel_size=voxel_size)
         if bad:
             raise ValueError(
@@ -152,7 +146,7 @@ def build_voxel_geometry(
             )
         uniq = sg.unique_voxels(keys)
         m = uniq.num_voxels
-        ids = wp.from_torch(torch.arange(m, dtype=torch.int32, device=positions.device), requires_grad=False)
+        ids = wp_view(torch.arange(m, dtype=torch.int32, device=positions.device))
         table = sg.hash_table_build(uniq.keys, ids, capacity=sg.table_capacity(m))
         start = wp.to_torch(uniq.voxel_start, requires_grad=False)
         geometry = VoxelGeometry(
@@ -180,9 +174,14 @@ def conv3d_weight_to_sparse(weight: torch.Tensor) -> torch.Tensor:
 # ---------------------------------------------------------------------------------------------------------
 # autograd functions (hand-written Warp backward)
 # ---------------------------------------------------------------------------------------------------------
-def _launch(fn, *tensors, out: torch.Tensor, **kw) -> torch.Tensor:
+def _pool(fn, x: torch.Tensor, sorted_points, voxel_start, point_to_voxel, *, rows: int, mean: bool) -> torch.Tensor:
+    """``fn`` (a segment-reduce or gather launcher) of ``x`` into a new ``[rows, C]`` tensor."""
+    from focusgs_warp.kernels import sparse_conv as sc
+
+    out = x.new_empty(rows, x.shape[1])
     with stream_scope(out.device):
-        fn(*[_wp(t) if isinstance(t, torch.Tensor) else t for t in tensors], _wp(out), **kw)
+        pooling = sc.sparse_pooling(wp_view(sorted_points), wp_view(voxel_start), wp_view(point_to_voxel))
+        fn(wp_view(x), pooling, wp_view(out), mean=mean)
     return out
 
 
@@ -193,17 +192,17 @@ class _PoolMean(torch.autograd.Function):
     def forward(ctx, features, sorted_points, voxel_start, point_to_voxel):
         from focusgs_warp.kernels import sparse_conv as sc
 
-        ctx.save_for_backward(point_to_voxel, voxel_start)
-        out = features.new_empty(voxel_start.shape[0] - 1, features.shape[1])
-        return _launch(sc.segment_reduce, features, sorted_points, voxel_start, out=out, mean=True)
+        ctx.save_for_backward(sorted_points, voxel_start, point_to_voxel)
+        return _pool(sc.sparse_conv_segment_reduce_launch, features, sorted_points, voxel_start, point_to_voxel,
+                     rows=voxel_start.shape[0] - 1, mean=True)
 
     @staticmethod
     def backward(ctx, adj_out):
         from focusgs_warp.kernels import sparse_conv as sc
 
-        point_to_voxel, voxel_start = ctx.saved_tensors
-        adj = adj_out.new_empty(point_to_voxel.shape[0], adj_out.shape[1])
-        _launch(sc.gather_rows, adj_out.contiguous(), point_to_voxel, voxel_start, out=adj, mean=True)
+        sorted_points, voxel_start, point_to_voxel = ctx.saved_tensors
+        adj = _pool(sc.sparse_conv_gather_launch, adj_out.contiguous(), sorted_points, voxel_start, point_to_voxel,
+                    rows=point_to_voxel.shape[0], mean=True)
         return adj, None, None, None
 
 
@@ -214,17 +213,17 @@ class _Unpool(torch.autograd.Function):
     def forward(ctx, voxel_features, sorted_points, voxel_start, point_to_voxel):
         from focusgs_warp.kernels import sparse_conv as sc
 
-        ctx.save_for_backward(sorted_points, voxel_start)
-        out = voxel_features.new_empty(point_to_voxel.shape[0], voxel_features.shape[1])
-        return _launch(sc.gather_rows, voxel_features, point_to_voxel, voxel_start, out=out, mean=False)
+        ctx.save_for_backward(sorted_points, voxel_start, point_to_voxel)
+        return _pool(sc.sparse_conv_gather_launch, voxel_features, sorted_points, voxel_start, point_to_voxel,
+                     rows=point_to_voxel.shape[0], mean=False)
 
     @staticmethod
     def backward(ctx, adj_out):
         from focusgs_warp.kernels import sparse_conv as sc
 
-        sorted_points, voxel_start = ctx.saved_tensors
-        adj = adj_out.new_empty(voxel_start.shape[0] - 1, adj_out.shape[1])
-        _launch(sc.segment_reduce, adj_out.contiguous(), sorted_points, voxel_start, out=adj, mean=False)
+        sorted_points, voxel_start, point_to_voxel = ctx.saved_tensors
+        adj = _pool(sc.sparse_conv_segment_reduce_launch, adj_out.contiguous(), sorted_points, voxel_start,
+                    point_to_voxel, rows=voxel_start.shape[0] - 1, mean=False)
         return adj, None, None, None
 
 
@@ -258,9 +257,9 @@ class _SubmConv(torch.autograd.Function):
         with stream_scope(x.device):
             if tiles:
                 b2 = (bias if bias is not None else x.new_zeros(weight.shape[2])).reshape(1, -1)
-                sc.conv_forward_tiled(_wp(x), _wp(nbr), _wp(weight), _wp(b2), _wp(y))
+                sc.sparse_conv_tile_fwd_launch(wp_view(x), wp_view(nbr), wp_view(weight), wp_view(b2), wp_view(y))
             else:
-                sc.conv_forward(_wp(x), _wp(nbr), _wp(weight), None if bias is None else _wp(bias), _wp(y))
+                sc.sparse_conv_fwd_launch(wp_view(x), wp_view(nbr), wp_view(weight), None if bias is None else wp_view(bias), wp_view(y))
         return y
 
     @staticmethod
@@ -276,16 +275,15 @@ class _SubmConv(torch.autograd.Function):
                 weight_t = weight.detach().flip(0).transpose(1, 2).contiguous()  # mirrored offsets, W^T
                 if ctx.tiles:
                     zeros = x.new_zeros(1, x.shape[1])
-                    sc.conv_forward_tiled(_wp(adj_y), _wp(nbr), _wp(weight_t), _wp(zeros), _wp(adj_x))
+                    sc.sparse_conv_tile_fwd_launch(wp_view(adj_y), wp_view(nbr), wp_view(weight_t), wp_view(zeros), wp_view(adj_x))
                 else:
-                    sc.conv_input_grad(_wp(adj_y), _wp(nbr), _wp(weight_t), _wp(adj_x))
+                    sc.sparse_conv_fwd_launch(wp_view(adj_y), wp_view(nbr), wp_view(weight_t), None, wp_view(adj_x))
             if ctx.needs_input_grad[1]:
                 adj_w = torch.empty_like(weight)
-                grad_fn = sc.conv_weight_grad_tiled if ctx.tiles else sc.conv_weight_grad
-                grad_fn(_wp(x), _wp(adj_y), _wp(nbr), _wp(adj_w))
+                sc.sparse_conv_weight_grad(wp_view(x), wp_view(adj_y), wp_view(nbr), wp_view(adj_w), tiled=ctx.tiles)
             if ctx.has_bias and ctx.needs_input_grad[2]:
                 adj_b = adj_y.new_empty(weight.shape[2])
-                sc.conv_bias_grad(_wp(adj_y), _wp(adj_b))
+                sc.sparse_conv_bwd_bias_launch(wp_view(adj_y), wp_view(adj_b))
         return adj_x, adj_w, adj_b, None, None, None
 
 
