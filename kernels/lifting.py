@@ -7,13 +7,43 @@ differentiated (index compaction, binary search), so the module is compiled with
 Compaction is count + exclusive scan + scatter: :func:`lift_flag` marks lifted pixels, ``wp.utils.array_scan``
 turns the flags into output slots, :func:`lift_segments` writes each lifted pixel to its slot. Slots follow
 the row-major order of (view, row, column), so the output order is deterministic on every device.
+
+Everything here is float32 (depth maps, cameras and segments), so the kernels are not generic; the camera frames
+and the nine per-segment outputs travel as the ``LiftCameras`` and ``LiftSegments`` structs. Launchers: one per
+kernel, ``<kernel>_launch``; :func:`lift_scan` is the one pipeline step (``wp.utils.array_scan``).
 """
 
 from __future__ import annotations
 
 import warp as wp
 
+from focusgs_warp.kernels.generic import fill_struct
+
 wp.set_module_options({"enable_backward": False})
+
+
+@wp.struct
+class LiftCameras:
+    """Per view ``v``: ``K^-1``, ``R_c2w`` and ``t_c2w`` (the camera centre, world metres)."""
+
+    k_inv: wp.array[wp.mat33]
+    c2w_rot: wp.array[wp.mat33]
+    c2w_trans: wp.array[wp.vec3]
+
+
+@wp.struct
+class LiftSegments:
+    """One row per lifted pixel (the fields of ``focusgs_warp.ops.lifting.RaySegments``, int32 indices)."""
+
+    p0: wp.array[wp.vec3]
+    p1: wp.array[wp.vec3]
+    origins: wp.array[wp.vec3]
+    dirs: wp.array[wp.vec3]
+    depth: wp.array[wp.float32]
+    t_near: wp.array[wp.float32]
+    t_far: wp.array[wp.float32]
+    view_index: wp.array[wp.int32]
+    pixel_index: wp.array[wp.int32]
 
 
 @wp.kernel
@@ -39,22 +69,12 @@ def lift_segments(
     depth: wp.array3d[wp.float32],
     flags: wp.array[wp.int32],
     slots: wp.array[wp.int32],
-    k_inv: wp.array[wp.mat33],
-    c2w_rot: wp.array[wp.mat33],
-    c2w_trans: wp.array[wp.vec3],
+    cams: LiftCameras,
     kappa_rel: float,
     kappa_abs: float,
     near_min: float,
     # outputs
-    p0: wp.array[wp.vec3],
-    p1: wp.array[wp.vec3],
-    origins: wp.array[wp.vec3],
-    dirs: wp.array[wp.vec3],
-    seg_depth: wp.array[wp.float32],
-    t_near: wp.array[wp.float32],
-    t_far: wp.array[wp.float32],
-    view_index: wp.array[wp.int32],
-    pixel_index: wp.array[wp.int32],
+    out: LiftSegments,
 ):
     """Segment of each flagged pixel: r = R_c2w K^-1 [x+0.5, y+0.5, 1], o = t_c2w, depths d -/+ Delta."""
     v, y, x = wp.tid()
@@ -68,17 +88,17 @@ def lift_segments(
     delta = kappa_rel * d + kappa_abs
     near = wp.max(d - delta, near_min)
     far = d + delta
-    r = c2w_rot[v] * (k_inv[v] * wp.vec3(float(x) + 0.5, float(y) + 0.5, 1.0))
-    o = c2w_trans[v]
-    p0[s] = o + near * r
-    p1[s] = o + far * r
-    origins[s] = o
-    dirs[s] = r
-    seg_depth[s] = d
-    t_near[s] = near
-    t_far[s] = far
-    view_index[s] = v
-    pixel_index[s] = y * w + x
+    r = cams.c2w_rot[v] * (cams.k_inv[v] * wp.vec3(float(x) + 0.5, float(y) + 0.5, 1.0))
+    o = cams.c2w_trans[v]
+    out.p0[s] = o + near * r
+    out.p1[s] = o + far * r
+    out.origins[s] = o
+    out.dirs[s] = r
+    out.depth[s] = d
+    out.t_near[s] = near
+    out.t_far[s] = far
+    out.view_index[s] = v
+    out.pixel_index[s] = y * w + x
 
 
 @wp.func
@@ -118,10 +138,24 @@ def lift_sample(
     t[q] = tq
 
 
+def lift_cameras(k_inv: wp.array, c2w_rot: wp.array, c2w_trans: wp.array) -> LiftCameras:
+    """``LiftCameras`` of ``[V]`` mat33, mat33 and vec3 arrays."""
+    return fill_struct(LiftCameras, k_inv=k_inv, c2w_rot=c2w_rot, c2w_trans=c2w_trans)
+
+
+def lift_segments_out(**arrays: wp.array) -> LiftSegments:
+    """``LiftSegments`` of its nine arrays, by field name (``p0=..., pixel_index=...``)."""
+    missing = set(LiftSegments.vars) - set(arrays)
+    if missing:
+        raise TypeError(f"lift_segments_out: missing {sorted(missing)}")
+    return fill_struct(LiftSegments, **arrays)
+
+
 def lift_flag_launch(depth: wp.array, mask: wp.array, near_min: float, flags: wp.array) -> None:
     """Launch :func:`lift_flag` over ``depth``'s [V, H, W] grid."""
-    wp.launch(lift_flag, dim=depth.shape, inputs=[depth, mask, float(near_min)], outputs=[flags],
-              device=depth.device)
+    if depth.size:
+        wp.launch(lift_flag, dim=depth.shape, inputs=[depth, mask, float(near_min)], outputs=[flags],
+                  device=depth.device)
 
 
 def lift_scan(flags: wp.array, slots: wp.array) -> None:
@@ -129,16 +163,17 @@ def lift_scan(flags: wp.array, slots: wp.array) -> None:
     wp.utils.array_scan(flags, slots, inclusive=False)
 
 
-def lift_segments_launch(depth, flags, slots, k_inv, c2w_rot, c2w_trans, kappa_rel, kappa_abs, near_min,
-                         outputs) -> None:
-    """Launch :func:`lift_segments`; ``outputs`` lists its nine output arrays in kernel order."""
-    wp.launch(lift_segments, dim=depth.shape,
-              inputs=[depth, flags, slots, k_inv, c2w_rot, c2w_trans, float(kappa_rel), float(kappa_abs),
-                      float(near_min)],
-              outputs=list(outputs), device=depth.device)
+def lift_segments_launch(depth: wp.array, flags: wp.array, slots: wp.array, cams: LiftCameras, kappa_rel: float,
+                         kappa_abs: float, near_min: float, out: LiftSegments) -> None:
+    """Launch :func:`lift_segments` over ``depth``'s [V, H, W] grid; flagged pixels write their slot of ``out``."""
+    if depth.size:
+        wp.launch(lift_segments, dim=depth.shape,
+                  inputs=[depth, flags, slots, cams, float(kappa_rel), float(kappa_abs), float(near_min)],
+                  outputs=[out], device=depth.device)
 
 
 def lift_sample_launch(cdf, p0, p1, u_segment, u_position, positions, segment_index, t) -> None:
     """Launch :func:`lift_sample` with one thread per query."""
-    wp.launch(lift_sample, dim=u_segment.shape[0], inputs=[cdf, p0, p1, u_segment, u_position],
-              outputs=[positions, segment_index, t], device=cdf.device)
+    if u_segment.shape[0]:
+        wp.launch(lift_sample, dim=u_segment.shape[0], inputs=[cdf, p0, p1, u_segment, u_position],
+                  outputs=[positions, segment_index, t], device=cdf.device)

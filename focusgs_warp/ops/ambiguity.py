@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 
 from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
-from focusgs_warp.runtime import init, stream_scope
+from focusgs_warp.runtime import init, stream_scope, wp_view
 
 
 @dataclass(frozen=True)
@@ -89,7 +89,7 @@ def ambiguity_mask(
     from focusgs_warp.kernels import ambiguity as k
 
     with stream_scope(depth.device):
-        k.ambiguity_gradient_launch(_wp(depth), lo, hi, tau_g, _wp(grad_mag), _wp(boundary))
+        k.ambiguity_gradient_launch(wp_view(depth), lo, hi, tau_g, wp_view(grad_mag), wp_view(boundary))
     mask = dilate_mask(boundary, kernel_size=kernel_size) if kernel_size > 1 else boundary.clone()
     return AmbiguityMask(mask=mask, boundary=boundary, grad_mag=grad_mag)
 
@@ -115,13 +115,5 @@ def dilate_mask(mask: torch.Tensor, *, kernel_size: int = 3) -> torch.Tensor:
 
     mask = mask.contiguous()
     with stream_scope(mask.device):
-        k.ambiguity_dilate_launch(_wp(mask), (kernel_size - 1) // 2, _wp(out))
+        k.ambiguity_dilate_launch(wp_view(mask), (kernel_size - 1) // 2, wp_view(out))
     return out
-
-
-def _wp(tensor: torch.Tensor):
-    """Warp view of a contiguous tensor on its own device, without gradient tracking."""
-    import warp as wp
-
-    return wp.from_torch(tensor, requires_grad=False)
-

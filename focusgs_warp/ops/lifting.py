@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 
 from focusgs_warp.checks import check_finite_float, check_same_device, check_tensor
-from focusgs_warp.runtime import init, stream_scope
+from focusgs_warp.runtime import init, stream_scope, wp_view
 
 
 @dataclass(frozen=True)
@@ -133,23 +133,20 @@ def lift_segments(
     flags = torch.zeros(max(n, 1), dtype=torch.int32, device=device)
     slots = torch.zeros_like(flags)
     with stream_scope(device):
-        if n:
-            k.lift_flag_launch(_wp(depth), _wp(mask), near_min, _wp(flags))
-        k.lift_scan(_wp(flags), _wp(slots))
+        k.lift_flag_launch(wp_view(depth), wp_view(mask), near_min, wp_view(flags))
+        k.lift_scan(wp_view(flags), wp_view(slots))
     count = int(slots[-1].item() + flags[-1].item())
     out = _empty_outputs(count, device)
     if count:
         with stream_scope(device):
-            k.lift_segments_launch(
-                _wp(depth), _wp(flags), _wp(slots), _wp(k_inv, wp.mat33), _wp(rot, wp.mat33),
-                _wp(trans, wp.vec3), kappa_rel, kappa_abs, near_min, [_wp_out(out, f) for f in _OUTPUT_ORDER])
+            cams = k.lift_cameras(wp_view(k_inv, wp.mat33), wp_view(rot, wp.mat33), wp_view(trans, wp.vec3))
+            views = {name: wp_view(t, wp.vec3 if t.dim() == 2 else None) for name, t in out.items()}
+            k.lift_segments_launch(wp_view(depth), wp_view(flags), wp_view(slots), cams, kappa_rel, kappa_abs,
+                                   near_min, k.lift_segments_out(**views))
     return RaySegments(
         p0=out["p0"], p1=out["p1"], origins=out["origins"], dirs=out["dirs"], depth=out["depth"],
         t_near=out["t_near"], t_far=out["t_far"], view_index=out["view_index"].long(),
         pixel_index=out["pixel_index"].long(), image_size=(int(depth.shape[1]), int(depth.shape[2])))
-
-
-_OUTPUT_ORDER = ("p0", "p1", "origins", "dirs", "depth", "t_near", "t_far", "view_index", "pixel_index")
 
 
 def _empty_outputs(count: int, device) -> dict[str, torch.Tensor]:
@@ -157,17 +154,3 @@ def _empty_outputs(count: int, device) -> dict[str, torch.Tensor]:
     flt = {name: torch.empty(count, dtype=torch.float32, device=device) for name in ("depth", "t_near", "t_far")}
     idx = {name: torch.empty(count, dtype=torch.int32, device=device) for name in ("view_index", "pixel_index")}
     return {**vec, **flt, **idx}
-
-
-def _wp_out(out: dict[str, torch.Tensor], name: str):
-    import warp as wp
-
-    return _wp(out[name], wp.vec3 if out[name].dim() == 2 else None)
-
-
-def _wp(tensor: torch.Tensor, dtype=None):
-    """Warp view of a contiguous tensor (``dtype`` packs the last axis, e.g. wp.vec3), no gradients."""
-    import warp as wp
-
-    return wp.from_torch(tensor, dtype=dtype, requires_grad=False)
-

@@ -29,7 +29,7 @@ import torch
 
 from focusgs_warp.checks import check_positive_int
 from focusgs_warp.ops.lifting import RaySegments
-from focusgs_warp.runtime import init, stream_scope
+from focusgs_warp.runtime import init, stream_scope, wp_view
 
 
 WEIGHTINGS = ("length", "pixel")
@@ -131,13 +131,10 @@ def sample_queries(
 
     from focusgs_warp.kernels import lifting as k
 
-    def view(x, dtype=None):
-        return wp.from_torch(x.contiguous(), dtype=dtype, requires_grad=False)
-
     u_segment, u_position = u_segment.to(device), u_position.to(device)
     p0, p1 = source.p0.contiguous(), source.p1.contiguous()
     with stream_scope(device):
-        k.lift_sample_launch(view(cdf), view(p0, wp.vec3), view(p1, wp.vec3), view(u_segment),
-                             view(u_position), view(positions, wp.vec3), view(segment_index), view(t))
+        k.lift_sample_launch(wp_view(cdf), wp_view(p0, wp.vec3), wp_view(p1, wp.vec3), wp_view(u_segment),
+                             wp_view(u_position), wp_view(positions, wp.vec3), wp_view(segment_index), wp_view(t))
     return QuerySamples(positions=positions, segment_index=segment_index.long(), t=t, segments=source,
                         used_fallback=used_fallback)
