@@ -10,9 +10,15 @@ interpolation of the corner colours, times a procedural texture factor of the wo
 plus a sky-dependent ambient term. Both faces of a triangle are lit (the normal is turned to face the ray).
 Rays that miss get a sky gradient and depth 0. RGB averages ``S`` sub-pixel samples; depth comes from a
 separate ray through the pixel centre.
+
+Everything is float32 (not generic). What travels together is packed: ``RaycastScene`` (the mesh, its colours
+and the light) and ``RaycastCameras`` (intrinsics and camera-to-world frames). One launcher,
+:func:`raycast_render_launch`.
 """
 
 import warp as wp
+
+from focusgs_warp.kernels.generic import fill_struct
 
 wp.set_module_options({"enable_backward": False})
 
@@ -20,6 +26,27 @@ TEXTURE_FLAT = wp.constant(0)
 TEXTURE_CHECKER = wp.constant(1)
 TEXTURE_NOISE = wp.constant(2)
 TEXTURE_FINE_NOISE = wp.constant(3)
+
+
+@wp.struct
+class RaycastScene:
+    """A triangle mesh with per-corner colours and per-triangle texture kinds, lit by a sun and the sky."""
+
+    mesh: wp.uint64  # wp.Mesh id (its BVH)
+    corner_colors: wp.array[wp.vec3]  # [T*3]
+    texture_kinds: wp.array[wp.int32]  # [T]
+    sun: wp.vec3  # unit direction towards the sun
+    ambient: float  # ambient light fraction in [0, 1]
+    max_t: float  # longest ray, in units of the direction's length
+
+
+@wp.struct
+class RaycastCameras:
+    """Per view: intrinsics ``Ks`` (pixels), camera-to-world rotation and camera centre (world metres)."""
+
+    Ks: wp.array[wp.mat33]
+    rot_c2w: wp.array[wp.mat33]
+    origins: wp.array[wp.vec3]
 
 
 @wp.func
@@ -79,61 +106,67 @@ def raycast_sky(d: wp.vec3) -> wp.vec3:
 
 
 @wp.func
-def raycast_shade(
-    mesh: wp.uint64,
-    corner_colors: wp.array[wp.vec3],
-    texture_kinds: wp.array[wp.int32],
-    origin: wp.vec3,
-    direction: wp.vec3,
-    sun: wp.vec3,
-    ambient: float,
-    max_t: float,
-) -> wp.vec3:
+def raycast_shade(scene: RaycastScene, origin: wp.vec3, direction: wp.vec3) -> wp.vec3:
     """Colour seen along one ray (sky when it hits nothing)."""
-    q = wp.mesh_query_ray(mesh, origin, direction, max_t)
+    q = wp.mesh_query_ray(scene.mesh, origin, direction, scene.max_t)
     if not q.result:
         return raycast_sky(direction)
     f = q.face
-    albedo = q.u * corner_colors[3 * f] + q.v * corner_colors[3 * f + 1] + (1.0 - q.u - q.v) * corner_colors[3 * f + 2]
+    cc = scene.corner_colors
+    albedo = q.u * cc[3 * f] + q.v * cc[3 * f + 1] + (1.0 - q.u - q.v) * cc[3 * f + 2]
     p = origin + q.t * direction
     n = q.normal
     if wp.dot(n, direction) > 0.0:
         n = -n
-    light = ambient * (0.75 + 0.25 * n[2]) + (1.0 - ambient) * wp.max(wp.dot(n, sun), 0.0)
-    return albedo * (raycast_texture(texture_kinds[f], p) * light)
+    light = scene.ambient * (0.75 + 0.25 * n[2]) + (1.0 - scene.ambient) * wp.max(wp.dot(n, scene.sun), 0.0)
+    return albedo * (raycast_texture(scene.texture_kinds[f], p) * light)
 
 
 @wp.kernel
 def raycast_render(
-    mesh: wp.uint64,
-    corner_colors: wp.array[wp.vec3],
-    texture_kinds: wp.array[wp.int32],
-    Ks: wp.array[wp.mat33],
-    rot_c2w: wp.array[wp.mat33],
-    origins: wp.array[wp.vec3],
+    scene: RaycastScene,
+    cams: RaycastCameras,
     offsets: wp.array[wp.vec2],
-    sun: wp.vec3,
-    ambient: float,
-    max_t: float,
+    # outputs
     rgb: wp.array3d[wp.vec3],
     depth: wp.array3d[float],
 ):
     """One thread per (view, row, column): ``rgb`` averages the sub-pixel ``offsets``; ``depth`` from the centre."""
     v, y, x = wp.tid()
-    K = Ks[v]
-    R = rot_c2w[v]
-    o = origins[v]
+    K = cams.Ks[v]
+    R = cams.rot_c2w[v]
+    o = cams.origins[v]
     color = wp.vec3(0.0)
     for s in range(offsets.shape[0]):
         px = float(x) + offsets[s][0]
         py = float(y) + offsets[s][1]
         d = R * wp.vec3((px - K[0, 2]) / K[0, 0], (py - K[1, 2]) / K[1, 1], 1.0)
-        c = raycast_shade(mesh, corner_colors, texture_kinds, o, d, sun, ambient, max_t)
+        c = raycast_shade(scene, o, d)
         color += wp.vec3(wp.clamp(c[0], 0.0, 1.0), wp.clamp(c[1], 0.0, 1.0), wp.clamp(c[2], 0.0, 1.0))
     rgb[v, y, x] = color / float(offsets.shape[0])
     dc = R * wp.vec3((float(x) + 0.5 - K[0, 2]) / K[0, 0], (float(y) + 0.5 - K[1, 2]) / K[1, 1], 1.0)
-    q = wp.mesh_query_ray(mesh, o, dc, max_t)
+    q = wp.mesh_query_ray(scene.mesh, o, dc, scene.max_t)
     z = float(0.0)
     if q.result:
         z = q.t
     depth[v, y, x] = z
+
+
+def raycast_scene(mesh: wp.Mesh, corner_colors: wp.array, texture_kinds: wp.array, *, sun, ambient: float,
+                  max_t: float) -> RaycastScene:
+    """``RaycastScene`` of a mesh (its BVH built), its colours and the light (``sun`` a unit 3-vector)."""
+    return fill_struct(RaycastScene, mesh=mesh.id, corner_colors=corner_colors, texture_kinds=texture_kinds,
+                       sun=wp.vec3(*sun), ambient=float(ambient), max_t=float(max_t))
+
+
+def raycast_cameras(Ks: wp.array, rot_c2w: wp.array, origins: wp.array) -> RaycastCameras:
+    """``RaycastCameras`` of ``[V]`` mat33, mat33 and vec3 arrays."""
+    return fill_struct(RaycastCameras, Ks=Ks, rot_c2w=rot_c2w, origins=origins)
+
+
+def raycast_render_launch(scene: RaycastScene, cams: RaycastCameras, offsets: wp.array, rgb: wp.array,
+                          depth: wp.array) -> None:
+    """Render ``rgb [V, H, W] vec3`` and ``depth [V, H, W]`` (one thread per pixel) on ``rgb``'s device."""
+    if rgb.size:
+        wp.launch(raycast_render, dim=rgb.shape, inputs=[scene, cams, offsets], outputs=[rgb, depth],
+                  device=rgb.device)

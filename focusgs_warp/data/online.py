@@ -164,13 +164,12 @@ def _moving_prims(stage, names: list[str]) -> list[bool]:
 
 def load_street(path, *, device) -> _Street:
     """Open one USD street and upload it to ``device`` (torch device)."""
-    import warp as wp
     from pxr import Usd, UsdGeom
 
-    from focusgs_warp.data.render_gt import PreparedMesh
+    from focusgs_warp.data.render_gt import prepare_mesh
     from focusgs_warp.data.scene_gen import read_ego_path
     from focusgs_warp.data.usd_mesh import _open, _stage_transform, load_usd_mesh
-    from focusgs_warp.runtime import init, warp_device
+    from focusgs_warp.runtime import init
 
     init()
     stage = _open(path)
@@ -186,16 +185,8 @@ def load_street(path, *, device) -> _Street:
     owner_of_prim[car_ids] = np.arange(len(car_ids))
     vertex_owner = np.repeat(owner_of_prim[scene.prim_paths], 3)
     car_vertex = np.flatnonzero(vertex_owner >= 0)
-    wdev = warp_device(device)
     points = torch.from_numpy(np.ascontiguousarray(scene.vertices, dtype=np.float32)).to(device)
-    mesh = wp.Mesh(points=wp.from_torch(points, dtype=wp.vec3, requires_grad=False),
-                   indices=wp.array(scene.triangles.reshape(-1), dtype=wp.int32, device=wdev))
-    prepared = PreparedMesh(
-        mesh=mesh, device=wdev,
-        corner_colors=wp.array(np.ascontiguousarray(scene.corner_colors, dtype=np.float32), dtype=wp.vec3,
-                               device=wdev),
-        texture_kinds=wp.array(np.ascontiguousarray(scene.texture_kinds, dtype=np.int32), dtype=wp.int32,
-                               device=wdev))
+    prepared = prepare_mesh(scene, device=device, points=points)
     info = stage.GetRootLayer().customLayerData.get("focusgs", {})
     name = os.path.splitext(os.path.basename(stage.GetRootLayer().realPath or str(path)))[0]
     return _Street(name=name, seed=info.get("seed"), ego_path=ego_path, stage=stage, prepared=prepared,

@@ -37,15 +37,22 @@ class RenderedViews:
     depth: torch.Tensor
 
 
-def prepare_mesh(scene, *, device="cpu") -> PreparedMesh:
-    """Upload ``scene`` (a MeshScene) to ``device`` (torch device or string) and build its BVH."""
+def prepare_mesh(scene, *, device="cpu", points=None) -> PreparedMesh:
+    """Upload ``scene`` (a MeshScene) to ``device`` (torch device or string) and build its BVH.
+
+    ``points``: optional float32 torch tensor ``[P, 3]`` on ``device`` to use as the mesh's vertices (shared
+    storage, so moving them and calling ``mesh.refit()`` animates the mesh); default: ``scene.vertices``.
+    """
     import warp as wp
 
-    from focusgs_warp.runtime import init, warp_device
+    from focusgs_warp.runtime import init, warp_device, wp_view
 
     init()
     wdev = warp_device(device)
-    points = wp.array(np.ascontiguousarray(scene.vertices, dtype=np.float32), dtype=wp.vec3, device=wdev)
+    if points is None:
+        points = wp.array(np.ascontiguousarray(scene.vertices, dtype=np.float32), dtype=wp.vec3, device=wdev)
+    else:
+        points = wp_view(points, wp.vec3)
     indices = wp.array(np.ascontiguousarray(scene.triangles.reshape(-1), dtype=np.int32), dtype=wp.int32,
                        device=wdev)
     return PreparedMesh(
@@ -100,7 +107,7 @@ def render_views(mesh_scene, Ks, viewmats, width: int, height: int, *, spp: int 
     """
     import warp as wp
 
-    from focusgs_warp.runtime import init, stream_scope
+    from focusgs_warp.runtime import init, stream_scope, wp_view
 
     check_positive_int("width", width)
     check_positive_int("height", height)
@@ -127,21 +134,14 @@ def render_views(mesh_scene, Ks, viewmats, width: int, height: int, *, spp: int 
     from focusgs_warp.kernels import raycast
 
     with stream_scope(wdev):  # on CUDA: torch's current stream, ordered with the torch allocations
-        wp.launch(
-            raycast.raycast_render,
-            dim=(V, height, width),
-            inputs=[
-                prepared.mesh.id, prepared.corner_colors, prepared.texture_kinds,
-                wp.array(Ks.astype(np.float32), dtype=wp.mat33, device=wdev),
-                wp.array(np.ascontiguousarray(c2w[:, :3, :3]).astype(np.float32), dtype=wp.mat33, device=wdev),
-                wp.array(np.ascontiguousarray(c2w[:, :3, 3]).astype(np.float32), dtype=wp.vec3, device=wdev),
-                wp.array(subpixel_offsets(spp), dtype=wp.vec2, device=wdev),
-                wp.vec3(*(sun / np.linalg.norm(sun)).tolist()), float(ambient), MAX_RAY_T,
-            ],
-            outputs=[wp.from_torch(rgb, dtype=wp.vec3, requires_grad=False),
-                     wp.from_torch(depth, requires_grad=False)],
-            device=wdev,
-        )
+        scene = raycast.raycast_scene(prepared.mesh, prepared.corner_colors, prepared.texture_kinds,
+                                      sun=(sun / np.linalg.norm(sun)).tolist(), ambient=ambient, max_t=MAX_RAY_T)
+        cams = raycast.raycast_cameras(
+            wp.array(Ks.astype(np.float32), dtype=wp.mat33, device=wdev),
+            wp.array(np.ascontiguousarray(c2w[:, :3, :3]).astype(np.float32), dtype=wp.mat33, device=wdev),
+            wp.array(np.ascontiguousarray(c2w[:, :3, 3]).astype(np.float32), dtype=wp.vec3, device=wdev))
+        raycast.raycast_render_launch(scene, cams, wp.array(subpixel_offsets(spp), dtype=wp.vec2, device=wdev),
+                                      wp_view(rgb, wp.vec3), wp_view(depth))
     return RenderedViews(rgb=rgb, depth=depth)
 
 __all__ = ["AMBIENT", "PreparedMesh", "RenderedViews", "SUN_DIRECTION", "prepare_mesh", "render_views",
