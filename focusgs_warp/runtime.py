@@ -1,7 +1,8 @@
-"""Warp runtime glue: one-time initialisation and torch-device -> Warp-device mapping.
+"""Warp runtime glue: one-time initialisation, torch-device -> Warp-device mapping, torch -> Warp views.
 
-Every op calls :func:`init` before its first ``wp.from_torch`` and launches on :func:`warp_device`
-of its input tensors inside :func:`stream_scope`, so CUDA work runs on torch's current stream.
+Every op calls :func:`init` before its first :func:`wp_view` (the one torch -> Warp view helper) and calls
+the kernels' launchers inside :func:`stream_scope` of its input tensors' device, so CUDA work runs on
+torch's current stream; a launcher takes its device from its arrays.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """The torch boundary: validated, differentiable ops backed by Warp kernels.
 
-Each op validates its inputs (clear errors naming the argument), views tensors with ``wp.from_torch``,
-launches on the tensors' device and returns a dataclass.
+Each op validates its inputs (clear errors naming the argument), views tensors with
+:func:`focusgs_warp.runtime.wp_view`, calls the kernels' launchers (never ``wp.launch`` itself) on the
+tensors' device inside :func:`focusgs_warp.runtime.stream_scope`, and returns a dataclass (docs/kernels.md).
 """
 
 from focusgs_warp.ops.ambiguity import AmbiguityMask, ambiguity_mask, dilate_mask

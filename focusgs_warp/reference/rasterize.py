@@ -12,6 +12,7 @@ import math
 
 import torch
 
+# gsplat's constants, restated on purpose: the twin imports nothing from kernels/ (STYLE.md layers)
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1e-4
