@@ -9,14 +9,6 @@ import pytest
 import warp as wp
 
 from focusgs_warp.kernels import sparse_grid as sg
-from focusgs_warp.runtime import init, warp_device
-
-
-@pytest.fixture
-def wdev(device) -> str:
-    """Warp device string of the torch ``device`` fixture."""
-    init()
-    return warp_device(device)
 
 
 def _coords_array(coords: np.ndarray, wdev: str) -> wp.array:
