@@ -17,15 +17,15 @@ W, H, N = 20, 17, 7  # 2 x 2 tiles, partial on both axes
 def _inputs(dtype, device):
     g = torch.Generator().manual_seed(2)
     m2 = torch.rand(N, 2, generator=g, dtype=torch.float64) * torch.tensor([W, H])
-    m2[:2] = 4.5  # two near-opaque Gaussians in front on pixel (4, 4): T would reach T_MIN, so the 2nd is skipped
+    m2[:3] = 4.5  # three near-opaque Gaussians in front on pixel (4, 4): the third would take T below T_MIN
     a = torch.rand(N, generator=g, dtype=torch.float64) * 0.3 + 0.05
     c = torch.rand(N, generator=g, dtype=torch.float64) * 0.3 + 0.05
     b = (torch.rand(N, generator=g, dtype=torch.float64) - 0.5) * 0.02
     conics = torch.stack([a, b, c], -1)
     depths = torch.rand(N, generator=g, dtype=torch.float64) + 1.0
-    depths[:2] = torch.tensor([0.5, 0.6])
+    depths[:3] = torch.tensor([0.5, 0.6, 0.7])
     opac = torch.rand(N, generator=g, dtype=torch.float64) * 0.6 + 0.35
-    opac[:2] = 0.999  # alpha clamps at 0.99
+    opac[:3] = torch.tensor([0.999, 0.97, 0.999])  # alphas 0.99 (clamped), 0.97, 0.99
     colors = torch.rand(N, 3, generator=g, dtype=torch.float64)
     bg = torch.tensor([[0.1, 0.2, 0.3]], dtype=torch.float64)
     return [t.to(dtype=dtype, device=device) for t in (m2, conics, depths, opac, colors, bg)]
@@ -92,7 +92,7 @@ def test_fwd_matches_torch_loop(device, wdev, dtype):
     torch.testing.assert_close(depth.cpu().double(), e_d, **tol)
     torch.testing.assert_close(alpha.cpu().double(), e_a, **tol)
     assert (alpha > 0.5).any() and (alpha < 0.1).any()
-    assert abs(float(alpha[4 * W + 4]) - kc.ALPHA_MAX) < 1e-6  # stopped before the second 0.99
+    assert abs(float(alpha[4 * W + 4]) - (1 - 0.01 * 0.03)) < 1e-5  # stopped before the third (1 - 3e-6)
     assert int(last_ids.max()) <= int(tile_last.max()) < 4 * N
 
 
