@@ -151,6 +151,61 @@ def raster_warp_sum3(v: Any):
     return wp.vector(raster_warp_sum(v[0]), raster_warp_sum(v[1]), raster_warp_sum(v[2]))
 
 
+@wp.func
+def raster_pixel_cotangents(p: wp.vec4i, grid: RasterGrid, out_alpha: Any, last_ids: wp.array(dtype=int),
+                            adj_image: Any, backgrounds: Any):
+    """(T_final, last, g_rgb, g_d, g_T) of pixel ``p``; zeros (and last = -1) for padding pixels of a tile."""
+    zero = out_alpha.dtype(0.0)
+    T_final = type(zero)(1.0)
+    last = int(-1)
+    g_rgb = wp.vector(zero, zero, zero)
+    g_d = zero
+    g_T = zero
+    if p[2] < grid.width and p[3] < grid.height:
+        pix = (p[0] * grid.height + p[3]) * grid.width + p[2]
+        T_final = type(zero)(1.0) - out_alpha[pix]
+        last = last_ids[pix]
+        g_rgb = adj_image.rgb[pix]
+        g_d = adj_image.depth[pix]
+        # rgb gets T_final * background and alpha = 1 - T_final
+        g_T = wp.dot(backgrounds[p[0]], g_rgb) - adj_image.alpha[pix]
+    return T_final, last, g_rgb, g_d, g_T
+
+
+@wp.func
+def raster_splat_vjp(o: Any, vis: Any, v_alpha: Any, c: Any, dx: Any, dy: Any):
+    """(adj mean2d, adj conic, adj opacity) of one splat at one pixel from the cotangent of its alpha."""
+    zero = type(o)(0.0)
+    v_m = wp.vector(zero, zero)
+    v_c = wp.vector(zero, zero, zero)
+    v_o = zero
+    if o * vis <= type(o)(ALPHA_MAX):  # the clamped alpha has no gradient
+        v_sigma = -o * vis * v_alpha
+        half = type(o)(0.5)
+        v_c = wp.vector(half * v_sigma * dx * dx, v_sigma * dx * dy, half * v_sigma * dy * dy)
+        v_m = wp.vector(v_sigma * (c[0] * dx + c[1] * dy), v_sigma * (c[1] * dx + c[2] * dy))
+        v_o = vis * v_alpha
+    return v_m, v_c, v_o
+
+
+@wp.func
+def raster_scatter_adjoints(tid: int, valid: bool, pair: int, n: int, v_m: Any, v_c: Any, v_z: Any, v_o: Any,
+                            v_col: Any, adj_splats: Any, adj_opacities: Any, adj_colors: Any):
+    """Add one step's cotangents: summed over the warp's 32 lanes on CUDA (one atomic each), per pixel on CPU."""
+    v_m = wp.vector(raster_warp_sum(v_m[0]), raster_warp_sum(v_m[1]))
+    v_c = raster_warp_sum3(v_c)
+    v_z = raster_warp_sum(v_z)
+    v_o = raster_warp_sum(v_o)
+    v_col = raster_warp_sum3(v_col)
+    # on CPU only contributing pixels add; on CUDA the lane-0 sum always does
+    if raster_warp_leader(tid) and (valid or raster_on_cuda(tid)):
+        wp.atomic_add(adj_splats.means2d, pair, v_m)
+        wp.atomic_add(adj_splats.conics, pair, v_c)
+        wp.atomic_add(adj_splats.depths, pair, v_z)
+        wp.atomic_add(adj_opacities, n, v_o)
+        wp.atomic_add(adj_colors, n, v_col)
+
+
 @wp.kernel
 def raster_composite_bwd(
     tiles: RasterTiles,
@@ -170,23 +225,11 @@ def raster_composite_bwd(
     tid = wp.tid()
     p = raster_pixel_of(tid, tiles.grid)
     slot = (p[0] << tiles.grid.tile_bits) + p[1]
-    inside = p[2] < tiles.grid.width and p[3] < tiles.grid.height
     zero = opacities.dtype(0.0)
     px = type(zero)(p[2]) + type(zero)(0.5)
     py = type(zero)(p[3]) + type(zero)(0.5)
-    T_final = type(zero)(1.0)
-    last = int(-1)
-    g_rgb = wp.vector(zero, zero, zero)
-    g_d = zero
-    g_T = zero
-    if inside:
-        pix = (p[0] * tiles.grid.height + p[3]) * tiles.grid.width + p[2]
-        T_final = type(zero)(1.0) - out_alpha[pix]
-        last = last_ids[pix]
-        g_rgb = adj_image.rgb[pix]
-        g_d = adj_image.depth[pix]
-        # rgb gets T_final * background and alpha = 1 - T_final
-        g_T = wp.dot(backgrounds[p[0]], g_rgb) - adj_image.alpha[pix]
+    T_final, last, g_rgb, g_d, g_T = raster_pixel_cotangents(p, tiles.grid, out_alpha, last_ids, adj_image,
+                                                             backgrounds)
     T = T_final
     acc_rgb = wp.vector(zero, zero, zero)
     acc_d = zero
@@ -199,13 +242,10 @@ def raster_composite_bwd(
         n = pair % tiles.grid.n_gaussians
         c = splats.conics[pair]
         off = raster_offset_and_sigma(splats.means2d[pair], c, px, py)
-        dx = off[0]
-        dy = off[1]
-        sigma = off[2]
-        vis = wp.exp(-sigma)
+        vis = wp.exp(-off[2])
         o = opacities[n]
         alpha = wp.min(type(zero)(ALPHA_MAX), o * vis)
-        valid = j <= last and sigma >= zero and alpha >= type(zero)(ALPHA_MIN)
+        valid = j <= last and off[2] >= zero and alpha >= type(zero)(ALPHA_MIN)
         v_m = wp.vector(zero, zero)
         v_c = wp.vector(zero, zero, zero)
         v_z = zero
@@ -223,24 +263,9 @@ def raster_composite_bwd(
             v_alpha = v_alpha - T_final * ra * g_T
             acc_rgb = acc_rgb + col * fac
             acc_d = acc_d + z * fac
-            if o * vis <= type(zero)(ALPHA_MAX):
-                v_sigma = -o * vis * v_alpha
-                half = type(zero)(0.5)
-                v_c = wp.vector(half * v_sigma * dx * dx, v_sigma * dx * dy, half * v_sigma * dy * dy)
-                v_m = wp.vector(v_sigma * (c[0] * dx + c[1] * dy), v_sigma * (c[1] * dx + c[2] * dy))
-                v_o = vis * v_alpha
-        v_m = wp.vector(raster_warp_sum(v_m[0]), raster_warp_sum(v_m[1]))
-        v_c = raster_warp_sum3(v_c)
-        v_z = raster_warp_sum(v_z)
-        v_o = raster_warp_sum(v_o)
-        v_col = raster_warp_sum3(v_col)
-        # on CPU only contributing pixels add; on CUDA the lane-0 sum always does
-        if raster_warp_leader(tid) and (valid or raster_on_cuda(tid)):
-            wp.atomic_add(adj_splats.means2d, pair, v_m)
-            wp.atomic_add(adj_splats.conics, pair, v_c)
-            wp.atomic_add(adj_splats.depths, pair, v_z)
-            wp.atomic_add(adj_opacities, n, v_o)
-            wp.atomic_add(adj_colors, n, v_col)
+            v_m, v_c, v_o = raster_splat_vjp(o, vis, v_alpha, c, off[0], off[1])
+        raster_scatter_adjoints(tid, valid, pair, n, v_m, v_c, v_z, v_o, v_col, adj_splats, adj_opacities,
+                                adj_colors)
 
 
 def _scalars(s):
