@@ -17,7 +17,7 @@ from typing import Any
 import warp as wp
 
 from focusgs_warp.kernels.generic import fill_struct, overload_floats, vec
-from focusgs_warp.kernels.raster_project import RasterSplats
+from focusgs_warp.kernels.raster_project import RasterSplats, raster_pair_index
 
 wp.set_module_options({"enable_backward": False})
 
@@ -91,8 +91,7 @@ def raster_bin_count(
 ):
     """counts[image * N + n] = tiles touched by Gaussian n in image (0 when culled or outside its range)."""
     tid = wp.tid()
-    img = tid // grid.n_gaussians
-    n = tid - img * grid.n_gaussians
+    img, n = raster_pair_index(tid, grid.n_gaussians)
     r = image_range[img]
     if n < r[0] or n >= r[1]:
         return
@@ -122,8 +121,7 @@ def raster_bin_emit(
     tid = wp.tid()
     if counts[tid] == 0:
         return
-    img = tid // grid.n_gaussians
-    n = tid - img * grid.n_gaussians
+    img, n = raster_pair_index(tid, grid.n_gaussians)
     pair = image_view[img] * grid.n_gaussians + n
     b = raster_tile_box(splats.means2d[pair], extents[pair], grid.width, grid.height)
     dbits = raster_float_bits(wp.float32(splats.depths[pair]))

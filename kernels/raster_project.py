@@ -64,6 +64,13 @@ def raster_quat_to_rotmat(q: Any):
 
 
 @wp.func
+def raster_pair_index(pair: int, n_gaussians: int):
+    """(view or image, Gaussian) of the flattened ``pair = v * N + n``."""
+    v = pair // n_gaussians
+    return v, pair - v * n_gaussians
+
+
+@wp.func
 def raster_view_rotation(m: Any):
     return wp.matrix(m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2], m[2, 0], m[2, 1], m[2, 2], shape=(3, 3))
 
@@ -163,9 +170,7 @@ def raster_project_fwd(
     extents: wp.array(dtype=Any),
 ):
     pair = wp.tid()
-    n_gaussians = gaussians.means.shape[0]
-    v = pair // n_gaussians
-    n = pair - v * n_gaussians
+    v, n = raster_pair_index(pair, gaussians.means.shape[0])
     vm = cam.viewmats[v]
     W = raster_view_rotation(vm)
     p = raster_to_camera(vm, gaussians.means[n])
@@ -236,9 +241,7 @@ def raster_project_bwd(
     adj_scales: wp.array(dtype=Any),
 ):
     pair = wp.tid()
-    n_gaussians = gaussians.means.shape[0]
-    v = pair // n_gaussians
-    n = pair - v * n_gaussians
+    v, n = raster_pair_index(pair, gaussians.means.shape[0])
     vm = cam.viewmats[v]
     W = raster_view_rotation(vm)
     p = raster_to_camera(vm, gaussians.means[n])
