@@ -1,8 +1,8 @@
-"""Warp runtime glue: one-time initialisation, torch-device -> Warp-device mapping, torch -> Warp views.
+"""Warp runtime glue: one-time initialisation, torch-device -> Warp-device mapping, torch <-> Warp views.
 
-Every op calls :func:`init` before its first :func:`wp_view` (the one torch -> Warp view helper) and calls
-the kernels' launchers inside :func:`stream_scope` of its input tensors' device, so CUDA work runs on
-torch's current stream; a launcher takes its device from its arrays.
+Every op calls :func:`init` before its first :func:`wp_view` (the one torch -> Warp view helper; its reverse
+is :func:`torch_view`) and calls the kernels' launchers inside :func:`stream_scope` of its input tensors'
+device, so CUDA work runs on torch's current stream; a launcher takes its device from its arrays.
 """
 
 from __future__ import annotations
@@ -67,6 +67,13 @@ def wp_view(tensor: torch.Tensor, dtype=None):
     if not tensor.is_contiguous():
         tensor = tensor.contiguous()
     return wp.from_torch(tensor, dtype=dtype, requires_grad=False)
+
+
+def torch_view(array) -> torch.Tensor:
+    """Torch tensor sharing a Warp array's storage (the reverse of :func:`wp_view`), without gradients."""
+    import warp as wp
+
+    return wp.to_torch(array, requires_grad=False)
 
 
 def wp_float(dtype: torch.dtype):

@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
-from focusgs_warp.runtime import init, stream_scope, wp_view
+from focusgs_warp.runtime import init, stream_scope, torch_view, wp_float, wp_view
 
 _FLOATS = (torch.float32, torch.float64)
 
@@ -84,7 +84,7 @@ class VoxelGeometry:
                 table = sg.sparse_hash_table(wp_view(self.table_keys), wp_view(self.table_values))
                 coords = wp_view(self.coords, wp.vec3i)
                 nbr = sg.neighbour_table(coords, table, kernel_size=kernel_size)
-                self.neighbours[kernel_size] = wp.to_torch(nbr, requires_grad=False)
+                self.neighbours[kernel_size] = torch_view(nbr)
         return self.neighbours[kernel_size]
 
     def nbr_t(self, kernel_size: int) -> torch.Tensor:
@@ -148,17 +148,17 @@ def build_voxel_geometry(
         m = uniq.num_voxels
         ids = wp_view(torch.arange(m, dtype=torch.int32, device=positions.device))
         table = sg.hash_table_build(uniq.keys, ids, capacity=sg.table_capacity(m))
-        start = wp.to_torch(uniq.voxel_start, requires_grad=False)
+        start = torch_view(uniq.voxel_start)
         geometry = VoxelGeometry(
             voxel_size=voxel_size,
             origin=origin,
-            coords=wp.to_torch(uniq.coords, requires_grad=False).reshape(m, 3),
-            point_to_voxel=wp.to_torch(uniq.row_to_voxel, requires_grad=False),
+            coords=torch_view(uniq.coords).reshape(m, 3),
+            point_to_voxel=torch_view(uniq.row_to_voxel),
             counts=(start[1:] - start[:-1]).to(torch.int32),
             voxel_start=start,
-            sorted_points=wp.to_torch(uniq.sorted_rows, requires_grad=False),
-            table_keys=wp.to_torch(table.keys, requires_grad=False),
-            table_values=wp.to_torch(table.values, requires_grad=False),
+            sorted_points=torch_view(uniq.sorted_rows),
+            table_keys=torch_view(table.keys),
+            table_values=torch_view(table.values),
         )
     for k in sizes:
         geometry.nbr(k)
@@ -232,11 +232,9 @@ ALGOS = ("auto", "simt", "tile")
 
 def _use_tiles(algo: str, c_in: int, c_out: int, dtype: torch.dtype) -> bool:
     """Tiled implicit GEMM when asked, or on "auto" when channels are multiples of 8 and >= 16."""
-    import warp as wp
-
     from focusgs_warp.kernels import sparse_conv as sc
 
-    wdt = wp.float32 if dtype == torch.float32 else wp.float64
+    wdt = wp_float(dtype)
     fits = sc.tile_shape(c_in, wdt) is not None and sc.tile_shape(c_out, wdt) is not None
     if algo == "tile" and not fits:
         raise ValueError(f"algo: 'tile' needs channel counts divisible by 8, got C_in={c_in}, C_out={c_out}")
