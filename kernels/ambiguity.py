@@ -8,6 +8,9 @@ Border rules (documented in ``focusgs_warp.ops.ambiguity``):
 - gradient: replicate border (``cv2.BORDER_REPLICATE``): a neighbour outside the image reads the nearest
   edge pixel, so the outermost column's D_x is ``Z(x+1) - Z(x)`` or ``Z(x) - Z(x-1)``;
 - dilation: pixels outside the image are ignored (never boundary), as ``cv2.dilate``'s default border.
+
+float32 only (depth maps are float32), so the kernels are not generic; each takes two or three arrays, so no
+struct. Launchers: one per kernel, ``<kernel>_launch``.
 """
 
 from __future__ import annotations
@@ -75,11 +78,13 @@ def ambiguity_dilate(
 def ambiguity_gradient_launch(depth: wp.array, lo: float, hi: float, tau_g: float,
                               grad_mag: wp.array, boundary: wp.array) -> None:
     """Launch :func:`ambiguity_gradient` over ``depth``'s [V, H, W] grid on its device."""
-    wp.launch(ambiguity_gradient, dim=depth.shape, inputs=[depth, float(lo), float(hi), float(tau_g)],
-              outputs=[grad_mag, boundary], device=depth.device)
+    if depth.size:
+        wp.launch(ambiguity_gradient, dim=depth.shape, inputs=[depth, float(lo), float(hi), float(tau_g)],
+                  outputs=[grad_mag, boundary], device=depth.device)
 
 
 def ambiguity_dilate_launch(mask: wp.array, radius: int, dilated: wp.array) -> None:
     """Launch :func:`ambiguity_dilate` (square window of side 2 * radius + 1) on ``mask``'s device."""
-    wp.launch(ambiguity_dilate, dim=mask.shape, inputs=[mask, int(radius)], outputs=[dilated],
-              device=mask.device)
+    if mask.size:
+        wp.launch(ambiguity_dilate, dim=mask.shape, inputs=[mask, int(radius)], outputs=[dilated],
+                  device=mask.device)
