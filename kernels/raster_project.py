@@ -82,6 +82,14 @@ def raster_to_camera(m: Any, x: Any):
 
 
 @wp.func
+def raster_pair_in_camera(pair: int, cam: Any, gaussians: Any):
+    """(view, Gaussian, view rotation W, camera-frame mean) of ``pair`` (the prelude of both kernels)."""
+    v, n = raster_pair_index(pair, gaussians.means.shape[0])
+    vm = cam.viewmats[v]
+    return v, n, raster_view_rotation(vm), raster_to_camera(vm, gaussians.means[n])
+
+
+@wp.func
 def raster_clip_limits(K: Any, width: int, height: int):
     # (lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg) on x/z and y/z, as gsplat's persp_proj
     fx = K[0, 0]
@@ -170,10 +178,7 @@ def raster_project_fwd(
     extents: wp.array(dtype=Any),
 ):
     pair = wp.tid()
-    v, n = raster_pair_index(pair, gaussians.means.shape[0])
-    vm = cam.viewmats[v]
-    W = raster_view_rotation(vm)
-    p = raster_to_camera(vm, gaussians.means[n])
+    v, n, W, p = raster_pair_in_camera(pair, cam, gaussians)
     splats.depths[pair] = p[2]
     o = gaussians.opacities[n]
     # NaN fails every comparison, so "not (o >= min)" also culls a NaN opacity
@@ -241,10 +246,7 @@ def raster_project_bwd(
     adj_scales: wp.array(dtype=Any),
 ):
     pair = wp.tid()
-    v, n = raster_pair_index(pair, gaussians.means.shape[0])
-    vm = cam.viewmats[v]
-    W = raster_view_rotation(vm)
-    p = raster_to_camera(vm, gaussians.means[n])
+    v, n, W, p = raster_pair_in_camera(pair, cam, gaussians)
     zero = type(p[0])(0.0)
     # depth is an output for every pair (culled ones included)
     adj_p = wp.vector(zero, zero, adj_splats.depths[pair])
