@@ -1,7 +1,8 @@
-"""Warp runtime glue: one-time initialisation and torch-device -> Warp-device mapping.
+"""Warp runtime glue: one-time initialisation, torch-device -> Warp-device mapping, torch <-> Warp views.
 
-Every op calls :func:`init` before its first ``wp.from_torch`` and launches on :func:`warp_device`
-of its input tensors inside :func:`stream_scope`, so CUDA work runs on torch's current stream.
+Every op calls :func:`init` before its first :func:`wp_view` (the one torch -> Warp view helper; its reverse
+is :func:`torch_view`) and calls the kernels' launchers inside :func:`stream_scope` of its input tensors'
+device, so CUDA work runs on torch's current stream; a launcher takes its device from its arrays.
 """
 
 from __future__ import annotations
@@ -51,3 +52,36 @@ def stream_scope(device: torch.device | str):
         return
     with wp.ScopedStream(wp.stream_from_torch(device)):
         yield
+
+
+def wp_view(tensor: torch.Tensor, dtype=None):
+    """Warp array sharing ``tensor``'s storage on its device, without gradient tracking.
+
+    ``dtype`` packs the last axis (``wp.vec3`` views ``[N, 3]`` as ``[N]`` vec3); None keeps the scalar type.
+    A non-contiguous input is copied first, so a tensor that a kernel writes must be contiguous (the ops
+    allocate their outputs, which always are).
+    """
+    import warp as wp
+
+    tensor = tensor.detach()
+    if not tensor.is_contiguous():
+        tensor = tensor.contiguous()
+    return wp.from_torch(tensor, dtype=dtype, requires_grad=False)
+
+
+def torch_view(array) -> torch.Tensor:
+    """Torch tensor sharing a Warp array's storage (the reverse of :func:`wp_view`), without gradients."""
+    import warp as wp
+
+    return wp.to_torch(array, requires_grad=False)
+
+
+def wp_float(dtype: torch.dtype):
+    """The Warp float type of a torch float dtype (float32 or float64)."""
+    import warp as wp
+
+    if dtype == torch.float64:
+        return wp.float64
+    if dtype == torch.float32:
+        return wp.float32
+    raise TypeError(f"expected a float32 or float64 tensor, got {dtype}")
