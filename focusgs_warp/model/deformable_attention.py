@@ -191,7 +191,8 @@ def sample_multiview(feature_maps, uvn: torch.Tensor, weights: torch.Tensor) -> 
     active = (weights.detach() != 0).flatten(2).any(-1)  # [Q, V]
     view_of_pair, query_of_pair = active.T.nonzero(as_tuple=True)  # view-major
     per_view = query_of_pair.split(torch.bincount(view_of_pair, minlength=V).tolist())
-    out = feature_maps[0].new_zeros(Q, G, C // G).to(torch.result_type(feature_maps[0], weights))
+    dtype = torch.result_type(feature_maps[0], weights)
+    out = None  # accumulated in the sampled values' dtype (float32 under autocast, where grid_sample runs in it)
     for level, fmap in enumerate(feature_maps):
         for v, queries in enumerate(per_view):
             n = queries.numel()
@@ -200,9 +201,11 @@ def sample_multiview(feature_maps, uvn: torch.Tensor, weights: torch.Tensor) -> 
             sampled = F.grid_sample(fmap[v:v + 1], grid[v, queries][None], mode="bilinear", padding_mode="zeros",
                                     align_corners=False)[0].reshape(G, C // G, n, P)
             w = weights[queries, v, level].permute(2, 0, 1)[:, None]  # [G, 1, n, P]
-            out = out.index_add(0, queries, (sampled * w).sum(-1).permute(2, 0, 1))
-    if query_of_pair.numel() == 0:  # nothing seen: keep the inputs in the graph (zero gradients, not None)
-        out = out + 0.0 * (grid.sum() + weights.sum() + sum(f.sum() for f in feature_maps))
+            part = (sampled * w).sum(-1).permute(2, 0, 1)
+            out = (part.new_zeros(Q, G, C // G) if out is None else out).index_add(0, queries, part)
+    if out is None:  # nothing seen: keep the inputs in the graph (zero gradients, not None)
+        out = 0.0 * (grid.sum() + weights.sum() + sum(f.sum() for f in feature_maps)) * weights.new_zeros(Q, G, C // G)
+    out = out.to(dtype)
     return out.reshape(Q, C)
 
 
