@@ -6,10 +6,12 @@
 # this machine found the CUDA kernel tests failing (/tmp/kernels_failed) and .device/prekern was carried,
 # that copy of focusgs_warp + kernels is used instead (and said so).
 . .device/setup_warp.sh
-src="$PWD"
-if [ -f /tmp/kernels_failed ] && [ -d .device/prekern ]; then src="$PWD/.device/prekern"; echo "env: using .device/prekern"; fi
-rm -rf /tmp/pkg && mkdir -p /tmp/pkg && cp -r "$src/focusgs_warp" /tmp/pkg/ && ln -s "$src/kernels" /tmp/pkg/focusgs_warp/kernels
+if [ -f /tmp/kernels_failed ] && [ -d .device/prekern ]; then
+  rm -rf focusgs_warp/ops focusgs_warp/runtime.py kernels && cp -r .device/prekern/kernels . \
+    && cp -r .device/prekern/focusgs_warp/ops .device/prekern/focusgs_warp/runtime.py focusgs_warp/ && echo "env: using .device/prekern"
+fi
+ln -sfn "$PWD/kernels" focusgs_warp/kernels  # this copy of the tree only: the package-dir mapping, without an install
 for whl in .device/wheels/*.whl .device/pywheels/*.whl; do [ -f "$whl" ] && python3 -m zipfile -e "$whl" /tmp/site/; done
-export PYTHONPATH="/tmp/pkg:/tmp/site${PYTHONPATH:+:$PYTHONPATH}"
+export PYTHONPATH="$PWD:/tmp/site${PYTHONPATH:+:$PYTHONPATH}"
 export PYTHONUNBUFFERED=1 WARP_CACHE_PATH=/tmp/warp-cache
 focusgs() { python3 -m focusgs_warp.cli "$@"; }
