@@ -1,7 +1,8 @@
 """The ``focusgs`` command line: ``focusgs <command> [<sub>] ...``.
 
-Each command lives in its own module, imported only when that command runs, so ``focusgs --help``
-stays fast. A command module defines ``add_arguments(parser)`` and ``main(args) -> int``.
+Each command lives in its own module, imported only when that command is on the command line (for its
+``add_arguments``, then its ``main``), so ``focusgs --help`` imports none of them and stays fast. A command
+module defines ``add_arguments(parser)`` and ``main(args) -> int``.
 """
 
 from __future__ import annotations
@@ -34,23 +35,27 @@ COMMANDS: dict[str, dict[str, tuple[str, str]]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser of ``focusgs``; only the command named in ``argv`` (default ``sys.argv[1:]``) gets its options."""
+    argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(prog="focusgs", description="FocusGS with NVIDIA Warp kernels")
     groups = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for group, subs in COMMANDS.items():
         if "" in subs:
-            module, help_text = subs[""]
-            sub = groups.add_parser(group, help=help_text)
-            sub.set_defaults(_module=module)
-            importlib.import_module(module).add_arguments(sub)
+            _add_command(groups, group, *subs[""], selected=argv[:1] == [group])
             continue
         gp = groups.add_parser(group, help=f"{group} commands")
         choices = gp.add_subparsers(dest="subcommand", required=True, metavar="NAME")
         for name, (module, help_text) in subs.items():
-            sub = choices.add_parser(name, help=help_text)
-            sub.set_defaults(_module=module)
-            importlib.import_module(module).add_arguments(sub)
+            _add_command(choices, name, module, help_text, selected=argv[:2] == [group, name])
     return parser
+
+
+def _add_command(subparsers, name: str, module: str, help_text: str, *, selected: bool) -> None:
+    sub = subparsers.add_parser(name, help=help_text)
+    sub.set_defaults(_module=module)
+    if selected:  # the only command module imported
+        importlib.import_module(module).add_arguments(sub)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     keeps its traceback."""
     from focusgs_warp.errors import user_error_message
 
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(argv).parse_args(argv)
     name = " ".join(p for p in (args.command, getattr(args, "subcommand", None)) if p)
     try:
         return int(importlib.import_module(args._module).main(args) or 0)

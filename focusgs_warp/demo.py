@@ -49,8 +49,8 @@ def main(args) -> int:
     from focusgs_warp.precision import autocast, check_precision, configure
     from focusgs_warp.eval.evaluate import evaluate_sample
     from focusgs_warp.io import Cameras, export_gaussians, export_ply, validate_stage
-    from focusgs_warp.train.objective import render
-    from focusgs_warp.train.run import default_device, model_from_checkpoint
+    from focusgs_warp.model.decoder import render
+    from focusgs_warp.restore import default_device, model_from_checkpoint
 
     if not os.path.isfile(args.checkpoint):
         raise SystemExit(f"--checkpoint: file not found: {args.checkpoint}")

@@ -75,7 +75,7 @@ print(f"scene {Path(scene_path).name}: {mesh.triangles.shape[0]} triangles, "
       f"ego path {ego.length:.1f} m at {ego.speed:.1f} m/s")
 
 from focusgs_warp.demo import ASSET
-from focusgs_warp.train.run import model_from_checkpoint
+from focusgs_warp.restore import model_from_checkpoint
 
 model, run_config, ckpt = model_from_checkpoint(ASSET, device=DEVICE)  # the shipped demo checkpoint
 RESOLUTION = tuple(run_config.data.resolution)  # the resolution it was trained at (56x100)
@@ -115,9 +115,9 @@ per view; PCC correlates the rendered depth with the relative-depth reference of
 protocol). Novel views (frames 1 and 2) and input views (frame 0) are reported separately.
 """),
     ("code", r"""
-from focusgs_warp.bench.common import print_table
+from focusgs_warp.report import print_table
 from focusgs_warp.eval.metrics import pcc, psnr, ssim
-from focusgs_warp.train.objective import render
+from focusgs_warp.model.decoder import render
 
 t0 = time.perf_counter()
 with torch.no_grad():

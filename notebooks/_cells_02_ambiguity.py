@@ -53,7 +53,7 @@ def show_png(path, image_bgr):
         print("wrote", path)
 
 
-from focusgs_warp.bench.common import print_table
+from focusgs_warp.report import print_table
 from focusgs_warp.data.build import build_dataset
 from focusgs_warp.data.dataset import BenchmarkDataset
 from focusgs_warp.data.scene_gen import generate_scene
@@ -186,9 +186,10 @@ oracle; IoU): ours (predicted and GT depth), a random mask with the same pixel c
 edges. The random mask is the chance level.
 """),
     ("code", r"""
-from focusgs_warp.eval.masks import mask_scores, oracle_error_mask, random_mask, rgb_edge_mask
+from focusgs_warp.eval.masks import mask_scores
+from focusgs_warp.model.query_sources import oracle_error_mask, random_mask, rgb_edge_mask
 from focusgs_warp.model.gaussians import Gaussians
-from focusgs_warp.train.objective import render
+from focusgs_warp.model.decoder import render
 
 b = recon.base.detach()
 painted = Gaussians(means=b.means, quats=b.quats, scales=b.scales, opacities=b.opacities,

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 
-from focusgs_warp.bench.common import device_name, print_table
+from focusgs_warp.report import device_name, print_table
 from focusgs_warp.data.build import build_dataset
 from focusgs_warp.data.dataset import BenchmarkDataset
 from focusgs_warp.data.scene_gen import generate_scene
@@ -66,7 +66,7 @@ from focusgs_warp.eval.metrics import psnr, ssim
 from focusgs_warp.model.focusgs import FocusGS
 from focusgs_warp.model.presets import preset
 from focusgs_warp.ops.ambiguity import ambiguity_mask
-from focusgs_warp.train.objective import render
+from focusgs_warp.model.decoder import render
 
 
 _warm = []

@@ -70,8 +70,9 @@ def bf16_check(ckpt_path: str, device: str, bins: int) -> dict:
 
     from focusgs_warp.eval.metrics import psnr
     from focusgs_warp.precision import autocast
-    from focusgs_warp.train.objective import render
-    from focusgs_warp.train.run import model_from_checkpoint, open_dataset
+    from focusgs_warp.model.decoder import render
+    from focusgs_warp.data.registry import open_dataset
+    from focusgs_warp.restore import model_from_checkpoint
 
     model, cfg, _ = model_from_checkpoint(ckpt_path, device=device)
     data = open_dataset(cfg.data, "test")
@@ -118,7 +119,8 @@ def main() -> int:
     import torch
 
     from focusgs_warp.eval.compare import save_compare
-    from focusgs_warp.train.run import model_from_checkpoint, open_dataset
+    from focusgs_warp.data.registry import open_dataset
+    from focusgs_warp.restore import model_from_checkpoint
 
     model, rcfg, _ = model_from_checkpoint(ckpt, device=a.device)
     sample = open_dataset(rcfg.data, "test")[0].to(a.device)

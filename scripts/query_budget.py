@@ -24,7 +24,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from focusgs_warp.data.dataset import BenchmarkDataset  # noqa: E402
-from focusgs_warp.model import queries  # noqa: E402
+from focusgs_warp.model import query_sources  # noqa: E402
 from focusgs_warp.model.depth_fill import fill_depth_holes  # noqa: E402
 from focusgs_warp.model.focusgs import Reconstruction  # noqa: E402
 from focusgs_warp.model.gaussians import Gaussians  # noqa: E402
@@ -48,8 +48,8 @@ def _dummy_base(device) -> Gaussians:
 def measure(sample, cfg, fill: bool) -> dict:
     depth = fill_depth_holes(sample.pseudo_depth) if fill else sample.pseudo_depth
     recon = Reconstruction(base=_dummy_base("cpu"), depth=depth)
-    anchors = queries.sample_anchors(cfg, recon, sample, torch.Generator().manual_seed(0))
-    mask = recon.mask
+    out = query_sources.sample_anchors(cfg, recon, sample, torch.Generator().manual_seed(0))
+    anchors, mask = out.positions, out.mask
     sky = sample.inputs.depths == 0
     dist = torch.linalg.vector_norm(anchors[:, :2], dim=-1)
     hist = [float(((dist >= lo) & (dist < hi)).float().mean()) for lo, hi in zip(BINS[:-1], BINS[1:])]
@@ -81,7 +81,7 @@ def low_res_coverage(root: str) -> dict:
         d = fill_depth_holes(s.pseudo_depth)
         for name, amb in (("tau_g scaled (default)", after),
                           ("tau_g = 3 m unscaled", dataclasses.replace(after, tau_g_reference_width=None))):
-            cover[name].append(float((queries.manifold_mask(d, amb) & queries.liftable(d, amb)[1]).float().mean()))
+            cover[name].append(float((query_sources.manifold_mask(d, amb) & query_sources.liftable(d, amb)[1]).float().mean()))
     return {k: sum(v) / len(v) for k, v in cover.items()}
 
 

@@ -58,7 +58,6 @@ model:
     - 50.0
     - 50.0
     - 12.0
-    learned_mask_weight: 0.1
   completion:
     n_queries: 60000
     n_blocks: 4
@@ -104,6 +103,7 @@ loss:
   lambda_comp: 1.0
   lambda_comp_lpips: 0.05
   lambda_comp_depth: 0.01
+  learned_mask_weight: 0.1
   masked_lpips: masked_image
   comp_views: inputs
   comp_depth: robust

@@ -61,7 +61,9 @@ def main(args: argparse.Namespace) -> int:
     """Time each stage and the whole chain; print a table and write JSON."""
     import torch
 
-    from focusgs_warp.bench.common import device_name, environment, print_table, time_median_ms, write_json
+    from focusgs_warp.bench.timing import time_median_ms
+
+    from focusgs_warp.report import device_name, environment, print_table, write_json
     from focusgs_warp.ops.ambiguity import ambiguity_mask
     from focusgs_warp.ops.lifting import lift_segments
     from focusgs_warp.ops.sampling import sample_queries

@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _stage_timings(ds, *, device, warmup: int, repeats: int) -> dict[str, dict]:
-    from focusgs_warp.bench.common import time_median_ms
+    from focusgs_warp.bench.timing import time_median_ms
 
     counter = iter(range(10**9))
     depth = ds.raycast(ds.bin(0))["depth"]
@@ -50,7 +50,9 @@ def main(args: argparse.Namespace) -> int:
 
     import torch
 
-    from focusgs_warp.bench.common import device_name, environment, print_table, synchronize, write_json
+    from focusgs_warp.bench.timing import synchronize
+
+    from focusgs_warp.report import device_name, environment, print_table, write_json
     from focusgs_warp.data.online import OnlineStreets, parse_resolution
     from focusgs_warp.data.online_scenes import generate_scenes, split_scene_seeds
 

@@ -82,7 +82,7 @@ class StageTimer:
     """``with timer("name"): ...`` records synchronised wall times [ms] per stage name."""
 
     def __init__(self, device) -> None:
-        from focusgs_warp.bench.common import synchronize
+        from focusgs_warp.bench.timing import synchronize
 
         self.device, self.sync, self.times = device, synchronize, defaultdict(list)
 
@@ -126,7 +126,7 @@ def _infer_once(model, sample, precision, stage=None):
     import torch
 
     from focusgs_warp.precision import autocast
-    from focusgs_warp.train.objective import render
+    from focusgs_warp.model.decoder import render
 
     with torch.no_grad(), autocast(sample.inputs.images.device, precision):
         recon = model(sample, stage=stage)
@@ -137,9 +137,9 @@ def _infer_once(model, sample, precision, stage=None):
 
 
 def bench_inference(model, sample, precision: str, device, warmup: int, repeats: int) -> dict:
-    from focusgs_warp.bench.common import time_median_ms
+    from focusgs_warp.bench.timing import time_median_ms
     from focusgs_warp.precision import autocast
-    from focusgs_warp.train.objective import render
+    from focusgs_warp.model.decoder import render
 
     import torch
 
@@ -166,7 +166,7 @@ def bench_inference(model, sample, precision: str, device, warmup: int, repeats:
 def bench_train_step(model, samples, precision: str, device, warmup: int, repeats: int) -> dict:
     import torch
 
-    from focusgs_warp.bench.common import synchronize
+    from focusgs_warp.bench.timing import synchronize
     from focusgs_warp.precision import autocast
     from focusgs_warp.train.losses import FocusGSLoss, LossConfig
     from focusgs_warp.train.objective import Objective
@@ -247,7 +247,7 @@ def _parse(args):
 def main(args) -> int:
     import tempfile
 
-    from focusgs_warp.bench.common import device_name, environment, print_table, write_json
+    from focusgs_warp.report import device_name, environment, print_table, write_json
     from focusgs_warp.precision import configure
 
     device, scale, height, width, precisions, repeats = _parse(args)

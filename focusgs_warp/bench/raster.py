@@ -71,7 +71,7 @@ def random_scene(n: int, views: int, width: int, height: int, *, device, seed: i
 
 
 def _time_ours(scene, width, height, device, repeats):
-    from focusgs_warp.bench.common import time_median_ms
+    from focusgs_warp.bench.timing import time_median_ms
     from focusgs_warp.ops import rasterize
 
     def fwd():
@@ -94,7 +94,7 @@ def _time_backward(setup, device, repeats):
     import statistics
     import time
 
-    from focusgs_warp.bench.common import synchronize
+    from focusgs_warp.bench.timing import synchronize
 
     samples = []
     for i in range(repeats + 2):
@@ -112,7 +112,7 @@ def _time_backward(setup, device, repeats):
 def _time_gsplat(scene, width, height, device, repeats):
     import gsplat
 
-    from focusgs_warp.bench.common import time_median_ms
+    from focusgs_warp.bench.timing import time_median_ms
 
     def fwd():
         return gsplat.rasterization(**scene, width=width, height=height, render_mode="RGB+ED", packed=False)
@@ -130,7 +130,7 @@ def _time_gsplat(scene, width, height, device, repeats):
 def main(args) -> int:
     import torch
 
-    from focusgs_warp.bench.common import device_name, environment, print_table, write_json
+    from focusgs_warp.report import device_name, environment, print_table, write_json
 
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     on_gpu = device.type == "cuda"

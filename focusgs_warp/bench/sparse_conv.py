@@ -48,7 +48,7 @@ def shell_points(n: int, *, extent: float, shells: int, seed: int, device, dtype
 def _time_case(pos, k: int, c: int, args, *, dense: bool, algo: str) -> dict:
     import torch
 
-    from focusgs_warp.bench.common import time_median_ms
+    from focusgs_warp.bench.timing import time_median_ms
     from focusgs_warp.ops.sparse_conv import build_voxel_geometry, sparse_conv3d
     from focusgs_warp.reference.sparse_conv import sparse_conv3d_dense
 
@@ -90,7 +90,7 @@ def _time_spconv(geom, feats, k: int, c: int, tk: dict):
         return None
     import torch
 
-    from focusgs_warp.bench.common import time_median_ms
+    from focusgs_warp.bench.timing import time_median_ms
     from focusgs_warp.ops.sparse_conv import voxel_pool
 
     coords = geom.coords - geom.coords.min(0).values
@@ -105,7 +105,7 @@ def _time_spconv(geom, feats, k: int, c: int, tk: dict):
 def main(args) -> int:
     import torch
 
-    from focusgs_warp.bench.common import device_name, environment, print_table, write_json
+    from focusgs_warp.report import device_name, environment, print_table, write_json
 
     if args.device == "cuda" and not torch.cuda.is_available():
         print("sparse-conv bench: CUDA requested but not available")

@@ -1,5 +1,5 @@
 """nuScenes loaders: the devkit's table layout here, Omni-Scene's bin layout in
-:mod:`focusgs_warp.data.omniscene` (re-exported from this module for backward compatibility).
+:mod:`focusgs_warp.data.omniscene`.
 
 Both produce :class:`focusgs_warp.data.sample.Sample` with the conventions of ``docs/conventions.md``:
 world frame = the LiDAR_TOP frame of the input (centre / key) frame (x right, y forward, z up),
@@ -22,12 +22,6 @@ from torch.utils.data import Dataset
 
 from focusgs_warp.data._camera_io import (
     CAMERAS, _check_resolution, _read_json, _rigid_inverse, _stack_views, read_image, resize_view,
-)
-# Omni-Scene's bin reader, re-exported: ``from focusgs_warp.data.nuscenes import OmniSceneBins`` still works.
-from focusgs_warp.data.omniscene import (
-    BIN_VERSION,  # noqa: F401 - re-exported, though (as before the split) not in __all__
-    BinAssetPaths, BinSplit, OmniSceneBins, bin_asset_paths, bin_view_order, load_bin,
-    read_bin_info, read_bin_tokens, relative_depth_from_disparity,
 )
 from focusgs_warp.data.sample import Sample
 
@@ -267,8 +261,6 @@ class NuScenesKeyFrames(Dataset):
 
 
 __all__ = [
-    "CAMERAS", "BinSplit", "NeighbourStep", "WorldFrame", "BinAssetPaths", "bin_asset_paths",
-    "read_bin_tokens", "read_bin_info", "bin_view_order", "load_bin", "OmniSceneBins",
-    "relative_depth_from_disparity", "read_image", "resize_view", "quat_wxyz_to_matrix",
+    "CAMERAS", "NeighbourStep", "WorldFrame", "read_image", "resize_view", "quat_wxyz_to_matrix",
     "NuScenesTables", "open_nuscenes", "sample_from_nuscenes", "key_frame_tokens", "NuScenesKeyFrames",
 ]

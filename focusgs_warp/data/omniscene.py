@@ -279,7 +279,7 @@ def load_bin(root, bin_token: str, *, resolution: tuple[int, int] | None = None,
 class OmniSceneBins(Dataset):
     """Omni-Scene's nuScenes bins as a torch Dataset of :class:`Sample` (see :func:`load_bin`)."""
 
-    def __init__(self, root, *, split: BinSplit | str = BinSplit.TEST,
+    def __init__(self, root, split: BinSplit | str = BinSplit.TEST, *,
                  resolution: tuple[int, int] | None = None, pseudo_depth: bool = True,
                  rel_depth: bool = True) -> None:
         self.root = Path(root)

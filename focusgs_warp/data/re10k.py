@@ -207,20 +207,20 @@ def sample_from_scene(scene: Re10kScene, context: list[int], target: list[int], 
 
 
 class Re10kDataset(Dataset):
-    """RealEstate10K scenes of one stage as a torch Dataset of :class:`Sample`.
+    """RealEstate10K scenes of one split (pixelSplat's "stage") as a torch Dataset of :class:`Sample`.
 
     Args:
-        root: the dataset folder (holds ``<stage>/index.json`` and the chunks).
-        stage: "train" or "test" (any sub-folder name).
+        root: the dataset folder (holds ``<split>/index.json`` and the chunks).
+        split: "train" or "test" (any sub-folder name).
         evaluation_index: path or dict ``{key: {"context": [...], "target": [...]} | null}``; the
             non-null keys, in its order, are the samples.
         image_shape: (H, W) of every view, (256, 256) by default.
         allow_missing: skip index keys absent from ``index.json`` (else ValueError listing them).
     """
 
-    def __init__(self, root, *, stage: str = "test", evaluation_index, image_shape=IMAGE_SHAPE,
+    def __init__(self, root, split: str = "test", *, evaluation_index, image_shape=IMAGE_SHAPE,
                  allow_missing: bool = False) -> None:
-        self.stage_dir = Path(root) / stage
+        self.stage_dir = Path(root) / split
         self.image_shape = _check_shape(image_shape)
         self.chunk_of = read_chunk_index(self.stage_dir)
         views = read_evaluation_index(evaluation_index)

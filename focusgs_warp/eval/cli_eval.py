@@ -32,9 +32,10 @@ def main(args) -> int:
 
     import torch
 
-    from focusgs_warp.bench.common import write_json, write_text
+    from focusgs_warp.report import write_json, write_text
     from focusgs_warp.eval.evaluate import evaluate
-    from focusgs_warp.train.run import default_device, model_from_checkpoint, open_dataset
+    from focusgs_warp.data.registry import open_dataset
+    from focusgs_warp.restore import default_device, model_from_checkpoint
 
     from focusgs_warp.precision import check_precision, configure
 

@@ -58,8 +58,9 @@ def main(args) -> int:
     import torch
 
     from focusgs_warp.errors import UserError
-    from focusgs_warp.train.objective import render
-    from focusgs_warp.train.run import default_device, model_from_checkpoint, open_dataset
+    from focusgs_warp.model.decoder import render
+    from focusgs_warp.data.registry import open_dataset
+    from focusgs_warp.restore import default_device, model_from_checkpoint
 
     device = torch.device(args.device) if args.device else default_device()
     model, cfg, _ = model_from_checkpoint(args.checkpoint, device=device)

@@ -31,7 +31,7 @@ def _depth_rgb(depth: torch.Tensor) -> np.ndarray:
 def compare_image(recon, sample: Sample, *, views: list[int] | None = None) -> np.ndarray:
     """uint8 [rows*H, 4*W, 3]: for each target view in ``views`` (default: the novel ones) GT | render |
     depth | where the extra Gaussians act."""
-    from focusgs_warp.train.objective import render
+    from focusgs_warp.model.decoder import render
 
     if views is None:
         views = [i for i, n in enumerate(sample.novel) if n] or list(range(sample.targets.count))

@@ -25,8 +25,11 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from focusgs_warp.eval import metrics
+from focusgs_warp.eval.masks import mask_scores
+from focusgs_warp.model.decoder import render
+from focusgs_warp.model.query_sources import VOLUME_SOURCES, oracle_target
 from focusgs_warp.precision import autocast
-from focusgs_warp.train.objective import render
+from focusgs_warp.report import device_name
 
 
 @dataclass
@@ -116,12 +119,8 @@ def evaluate_sample(model, sample, *, lpips_fn=None, score_mask: bool = True, pr
 
 def _mask_scores(model, recon, sample) -> dict[str, float] | None:
     """The query mask scored against the oracle error mask of this model's G_base (None without a 2D mask)."""
-    from focusgs_warp.eval.masks import mask_scores
-    from focusgs_warp.model.focusgs import QuerySource
-    from focusgs_warp.model.queries import oracle_target
-
     config = model.config
-    if recon.mask is None or recon.used_fallback or config.query_source is QuerySource.RANDOM_VOLUME:
+    if recon.mask is None or recon.used_fallback or config.query_source in VOLUME_SOURCES:
         return None  # no mask, or queries that do not come from it (row (c) draws them in the volume)
     s = mask_scores(recon.mask, oracle_target(recon, sample, config.ambiguity.oracle_top_fraction))
     return {"recall": s.overall_recall, "precision": s.overall_precision, "iou": s.overall_iou,
@@ -141,8 +140,6 @@ def _mean_mask(rows) -> dict[str, float | None] | None:
 def evaluate(model, samples, *, device, warmup: int = 2, lpips_fn=None, lpips_note: str = "",
              precision: str = "fp32") -> EvalResult:
     """Evaluate ``model`` on an iterable of Samples; the first ``warmup`` are also timed out of the latency."""
-    from focusgs_warp.bench.common import device_name
-
     model.eval()
     rows = []
     for sample in samples:

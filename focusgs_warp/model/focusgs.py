@@ -4,7 +4,8 @@
 [ambiguity localization on the predicted depth -> ray-segment lifting -> N_q queries -> targeted
 structure completion (G_comp)] and/or [an Omni-Scene-like triplane volume branch (G_vol)].
 
-Rows of the paper are config switches, not forks (presets in :mod:`focusgs_warp.model.presets`):
+Rows of the paper are config switches, not forks (presets in :mod:`focusgs_warp.model.presets`; the query
+sources in :mod:`focusgs_warp.model.query_sources`):
 (a) pixel baseline: ``pixel.use_depth_init=False``, ``completion=None``; (b) + depth init;
 (c) + random structure completion: ``query_source="random_volume"``; (d) FocusGS: ``"manifold"``;
 mask variants ``random_mask`` / ``rgb_edge`` / ``oracle`` / ``learned`` (a small head on the pixel
@@ -17,92 +18,17 @@ from __future__ import annotations
 import contextlib
 import zlib
 from dataclasses import dataclass, field
-from enum import Enum
-from typing import Literal
 
 import torch
 from torch import nn
 
-from focusgs_warp.checks import check_finite_float
 from focusgs_warp.data.sample import Sample
 from focusgs_warp.model.backbone import Backbone, BackboneConfig
 from focusgs_warp.model.completion import CompletionConfig, TargetedCompletion
 from focusgs_warp.model.gaussians import Gaussians
 from focusgs_warp.model.pixel_branch import PixelBranch, PixelBranchConfig
+from focusgs_warp.model.query_sources import HEAD_SOURCES, AmbiguityConfig, QuerySource, mask_head, sample_anchors
 from focusgs_warp.model.volume_branch import VolumeBranch, VolumeBranchConfig
-
-
-class QuerySource(str, Enum):
-    """Where the completion queries come from."""
-
-    MANIFOLD = "manifold"  # ours: the depth-gradient ambiguity manifold, lifted to ray segments
-    RANDOM_VOLUME = "random_volume"  # row (c): uniform in the scene volume
-    RANDOM_MASK = "random_mask"  # a random 2D mask with the manifold's density, lifted
-    RGB_EDGE = "rgb_edge"  # Canny edges of the input images (dilated like the manifold), lifted
-    ORACLE = "oracle"  # top-error pixels of the base render versus the input images, lifted
-    LEARNED = "learned"  # a small head on the pixel features predicts the mask (trained towards the oracle mask)
-
-
-@dataclass(frozen=True)
-class AmbiguityConfig:
-    """Ambiguity localization and query sampling (paper Sec. "Geometric Ambiguity Localization")."""
-
-    tau_g: float = 3.0
-    """Gradient threshold on the central-difference depth gradient [m per pixel step] (paper: 3, at 224x400)."""
-    tau_g_reference_width: int | None = 400
-    """Image width at which ``tau_g`` holds; at width W the threshold is ``tau_g * reference / W``, so a slope
-    (whose gradient per pixel step grows as pixels get coarser) stays below it at every resolution. None uses
-    ``tau_g`` as it is at every width. (Jumps smaller than the scaled threshold are then missed at low
-    resolution: at 56x100 only jumps of >= 12 m count; that is the price of not marking ground slopes.)"""
-    kernel_size: int = 3
-    """Side of the square dilation window, odd (paper: 3)."""
-    depth_range: tuple[float, float] = (0.0, 100.0)
-    """Depth is clipped to this range before the gradient [m] (paper: [0, 100])."""
-    kappa_rel: float = 0.1
-    """Segment half-length relative to depth: Delta = kappa_rel d + kappa_abs (paper gives none)."""
-    kappa_abs: float = 0.5
-    """Absolute part of the segment half-length [m]."""
-    lift_clipped: bool = True
-    """Lift the depth clipped to ``depth_range`` and leave out pixels at or beyond the clip (sky, holes), so
-    no query lands past the far clip. False lifts the raw depth of every masked pixel (sky at 200 m gets 41 m
-    segments)."""
-    query_weighting: Literal["pixel", "length"] = "pixel"
-    """How queries are spread over the lifted segments: "pixel" = the same expected number per masked pixel
-    (the budget follows the 2D manifold), "length" = uniform over the union of segments (the paper's
-    U(O_3d); far pixels get ~d/10 times more). See focusgs_warp.ops.sampling."""
-    oracle_top_fraction: float = 0.1
-    """Oracle mask: this fraction of highest-error pixels per view."""
-    volume_range: tuple[float, float, float, float, float, float] = (-50.0, -50.0, -3.0, 50.0, 50.0, 12.0)
-    """Box for ``random_volume`` queries, (x0, y0, z0, x1, y1, z1) [m] (Omni-Scene's pc_range)."""
-    learned_mask_weight: float = 0.1
-    """``learned`` source: weight of the head's BCE loss towards the oracle error mask."""
-
-    def threshold(self, width: int) -> float:
-        """The gradient threshold [m per pixel step] at image width ``width``."""
-        if self.tau_g_reference_width is None:
-            return self.tau_g
-        return self.tau_g * self.tau_g_reference_width / width
-
-    def __post_init__(self) -> None:
-        from focusgs_warp.ops.ambiguity import check_depth_range, check_kernel_size
-
-        check_kernel_size(self.kernel_size)
-        check_depth_range(self.depth_range)
-        check_finite_float("tau_g", self.tau_g, minimum=0.0)
-        if self.tau_g_reference_width is not None and (isinstance(self.tau_g_reference_width, bool) or not isinstance(
-                self.tau_g_reference_width, int) or self.tau_g_reference_width < 1):
-            raise ValueError(f"tau_g_reference_width: expected a positive int or None, got {self.tau_g_reference_width!r}")
-        if self.query_weighting not in ("pixel", "length"):
-            raise ValueError(f"query_weighting: expected 'pixel' or 'length', got {self.query_weighting!r}")
-        check_finite_float("kappa_rel", self.kappa_rel, minimum=0.0)
-        check_finite_float("kappa_abs", self.kappa_abs, minimum=0.0)
-        check_finite_float("oracle_top_fraction", self.oracle_top_fraction, minimum=0.0, strict=True)
-        check_finite_float("learned_mask_weight", self.learned_mask_weight, minimum=0.0)
-        if self.oracle_top_fraction > 1:
-            raise ValueError(f"oracle_top_fraction: expected a fraction in (0, 1], got {self.oracle_top_fraction}")
-        lo, hi = self.volume_range[:3], self.volume_range[3:]
-        if not all(a < b for a, b in zip(lo, hi)):
-            raise ValueError(f"volume_range: expected (x0, y0, z0, x1, y1, z1) with x0 < x1 etc., got {self.volume_range}")
 
 
 @dataclass(frozen=True)
@@ -214,9 +140,8 @@ class FocusGS(nn.Module):
         self.completion = TargetedCompletion(config.completion) if config.completion is not None else None
         self.volume = VolumeBranch(config.volume) if config.volume is not None else None
         self.mask_head = None
-        if config.completion is not None and config.query_source is QuerySource.LEARNED:
-            w = config.pixel.unet_channels[0]
-            self.mask_head = nn.Sequential(nn.Conv2d(w, 16, 3, padding=1), nn.GELU(), nn.Conv2d(16, 1, 1))
+        if config.completion is not None and config.query_source in HEAD_SOURCES:
+            self.mask_head = mask_head(config.pixel.unet_channels[0])
 
     def forward(self, sample: Sample, *, generator: torch.Generator | None = None, stage=None) -> Reconstruction:
         """Reconstruct one sample from its input views.
@@ -241,12 +166,14 @@ class FocusGS(nn.Module):
             if generator is None and not self.training:
                 generator = torch.Generator().manual_seed(zlib.crc32(sample.key.encode()))
             with stage("queries"):
-                anchors = self._anchors(recon, sample, generator)
+                anchors = sample_anchors(self.config, recon, sample, generator)
             with stage("completion"):
                 n_levels = self.config.completion.attention.num_levels
-                out = self.completion(anchors, levels[:n_levels], views.Ks, views.viewmats, image_size=(H, W))
+                out = self.completion(anchors.positions, levels[:n_levels], views.Ks, views.viewmats,
+                                      image_size=(H, W))
             recon.completion = out.gaussians
-            recon.anchors = anchors
+            recon.anchors = anchors.positions
+            recon.mask, recon.n_segments, recon.used_fallback = anchors.mask, anchors.n_segments, anchors.used_fallback
         if self.volume is not None:
             with stage("volume"):
                 n_levels = self.config.volume.num_levels
@@ -257,7 +184,5 @@ class FocusGS(nn.Module):
             recon.volume = vol.gaussians
         return recon
 
-    def _anchors(self, recon: Reconstruction, sample: Sample, generator) -> torch.Tensor:
-        from focusgs_warp.model import queries
 
-        return queries.sample_anchors(self.config, recon, sample, generator)
+__all__ = ["FocusGS", "FocusGSConfig", "Reconstruction"]

@@ -19,13 +19,18 @@ import dataclasses
 from focusgs_warp.model.backbone import BackboneConfig
 from focusgs_warp.model.completion import CompletionConfig
 from focusgs_warp.model.deformable_attention import MultiViewDeformableAttentionConfig
-from focusgs_warp.model.focusgs import AmbiguityConfig, FocusGSConfig, QuerySource
+from focusgs_warp.model.focusgs import FocusGSConfig
 from focusgs_warp.model.pixel_branch import PixelBranchConfig
+from focusgs_warp.model.query_sources import AmbiguityConfig, QuerySource
 from focusgs_warp.model.volume_branch import VolumeBranchConfig
 
 ROWS = ("pixel_baseline", "depth_init", "random_completion", "focusgs", "mask_random", "mask_rgb_edge",
         "mask_learned", "mask_oracle", "no_self_context", "no_cross_view", "omni_like")
 PAPER_PIXELS = 224 * 400
+ROW_SOURCES = {"random_completion": QuerySource.RANDOM_VOLUME, "mask_random": QuerySource.RANDOM_MASK,
+               "mask_rgb_edge": QuerySource.RGB_EDGE, "mask_oracle": QuerySource.ORACLE,
+               "mask_learned": QuerySource.LEARNED}
+"""The query source of each row that does not use the manifold (the others: ``QuerySource.MANIFOLD``)."""
 
 
 def scaled_queries(n_queries: int, height: int, width: int) -> int:
@@ -105,12 +110,9 @@ def preset(row: str, *, scale: str = "paper", n_queries: int | None = None, n_bl
         return replace(cfg, completion=None)
     if row == "omni_like":
         return replace(cfg, completion=None, volume=_volume(scale))
-    sources = {"random_completion": QuerySource.RANDOM_VOLUME, "mask_random": QuerySource.RANDOM_MASK,
-               "mask_rgb_edge": QuerySource.RGB_EDGE, "mask_oracle": QuerySource.ORACLE,
-               "mask_learned": QuerySource.LEARNED}
     if row == "no_self_context":
         comp = replace(comp, use_self_context=False)
     if row == "no_cross_view":
         comp = replace(comp, use_cross_view=False)
-    return replace(cfg, completion=comp, query_source=sources.get(row, QuerySource.MANIFOLD),
+    return replace(cfg, completion=comp, query_source=ROW_SOURCES.get(row, QuerySource.MANIFOLD),
                    ambiguity=AmbiguityConfig())

@@ -34,7 +34,7 @@ def make_loss_fn(objective):
 def preview(model, batch) -> dict:
     """First target view's render, its depth and the first input view's query mask."""
     from focusgs_warp.train.logging import normalize_image
-    from focusgs_warp.train.objective import render
+    from focusgs_warp.model.decoder import render
 
     sample = batch[0]
     recon = model(sample)
@@ -69,7 +69,8 @@ def main(args) -> int:
     from focusgs_warp.train.distributed import cleanup, setup_distributed
     from focusgs_warp.train.losses import FocusGSLoss
     from focusgs_warp.train.objective import Objective
-    from focusgs_warp.train.run import load_run_config, open_dataset
+    from focusgs_warp.data.registry import open_dataset
+    from focusgs_warp.train.run import load_run_config, migrate_run_config
     from focusgs_warp.train.trainer import Trainer
 
     cfg = load_run_config(args.config, args.overrides)
@@ -81,7 +82,8 @@ def main(args) -> int:
         model, init_seed = build_model(cfg)
         objective = Objective(FocusGSLoss(cfg.loss).to(info.device))
         trainer = Trainer(model, dataset, make_loss_fn(objective), cfg.trainer, collate_fn=list, preview_fn=preview,
-                          config_dict=to_dict(cfg), extra={"init_seed": init_seed}, dist_info=info)
+                          config_dict=to_dict(cfg), extra={"init_seed": init_seed}, dist_info=info,
+                          migrate_config=migrate_run_config)
         result = trainer.fit(resume=args.resume)
         if result.interrupted:
             name = signal.Signals(result.stop_signal).name

@@ -61,6 +61,9 @@ class LossConfig:
     """lambda_c1: weight of the masked LPIPS inside L_comp (Omni-Scene's volume LPIPS: 0.05)."""
     lambda_comp_depth: float = 0.01
     """lambda_c2: weight of the masked depth L1 [per metre] inside L_comp (Omni-Scene: 0.01)."""
+    learned_mask_weight: float = 0.1
+    """Weight of the learned mask head's BCE towards the oracle error mask (rows whose query source has a
+    head, ``mask_learned``; focusgs_warp.model.query_sources)."""
     masked_lpips: str = "masked_image"
     """How the masked LPIPS is formed: "masked_image" or "spatial" (see the module docstring)."""
     comp_views: str = "inputs"
@@ -78,7 +81,7 @@ class LossConfig:
     """Local VGG16 weights for LPIPS (else $FOCUSGS_VGG16_WEIGHTS or the torch hub cache)."""
 
     def __post_init__(self) -> None:
-        for name in ("lambda_lpips", "lambda_comp", "lambda_comp_lpips", "lambda_comp_depth"):
+        for name in ("lambda_lpips", "lambda_comp", "lambda_comp_lpips", "lambda_comp_depth", "learned_mask_weight"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < float("inf"):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")

@@ -11,37 +11,17 @@
 - The mask is the one the queries were lifted from (the ambiguity manifold for FocusGS, the variant's
   mask for the mask rows, the manifold for random-volume queries); for the Omni-like row it is
   Omni-Scene's: input pixels whose pseudo-depth point lies inside the volume range.
-- The ``learned`` mask row adds ``learned_mask_weight * BCE(head logits, oracle error mask of G_base)``.
+- A row with a learned mask head adds ``loss.learned_mask_weight * BCE(head logits, oracle error mask of G_base)``.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import torch
 
 from focusgs_warp.data.sample import Sample, Views
 from focusgs_warp.geometry import pixel_rays
-from focusgs_warp.model.gaussians import Gaussians
-from focusgs_warp.model.queries import liftable, manifold_mask
-from focusgs_warp.ops import rasterize
-
-
-@dataclass
-class Render:
-    """rgb [V, H, W, 3], accumulated depth and alpha [V, H, W] of one Gaussian set at some views."""
-
-    rgb: torch.Tensor
-    depth: torch.Tensor
-    alpha: torch.Tensor
-
-
-def render(gaussians: Gaussians, views: Views, *, background=None) -> Render:
-    """Render ``gaussians`` at ``views`` (all views in one launch)."""
-    g = gaussians
-    out = rasterize(g.means, g.quats, g.scales, g.opacities, g.colors, views.viewmats, views.Ks,
-                    views.width, views.height, background=background, check_finite=False)
-    return Render(rgb=out.rgb, depth=out.depth, alpha=out.alpha)
+from focusgs_warp.model.decoder import Render, render
+from focusgs_warp.model.query_sources import liftable, manifold_mask, mask_head_loss
 
 
 def points_in_range(views: Views, depth: torch.Tensor, volume_range) -> torch.Tensor:
@@ -130,11 +110,7 @@ class Objective:
 
     def _learned_mask_term(self, model, recon, sample: Sample, terms: dict) -> dict:
         """BCE of the learned mask head towards the oracle error mask of G_base at the input views."""
-        from focusgs_warp.model.queries import oracle_target
-
-        amb = getattr(model, "module", model).config.ambiguity
-        target = oracle_target(recon, sample, amb.oracle_top_fraction).to(recon.mask_logits.dtype)
-        bce = torch.nn.functional.binary_cross_entropy_with_logits(recon.mask_logits, target)
+        bce = mask_head_loss(recon, sample, getattr(model, "module", model).config.ambiguity)
         terms = dict(terms, mask_bce=bce)
-        terms["total"] = terms["total"] + amb.learned_mask_weight * bce
+        terms["total"] = terms["total"] + self.loss.config.learned_mask_weight * bce
         return terms

@@ -1,5 +1,8 @@
 """A whole training run's config (model + loss + trainer + data), loaded strictly from YAML.
 
+Importing it loads no training loop (the trainer's options live in ``trainer_config``), so every
+command can read a checkpoint's config (:mod:`focusgs_warp.restore`).
+
 ``configs/<scale>/<row>.yaml`` mirror :func:`focusgs_warp.model.presets.preset` (a test checks they
 load to exactly the preset), so the YAML tree mirrors the source tree: ``model.backbone``,
 ``model.pixel``, ``model.completion.attention``, ``loss``, ``trainer``, ``data``.
@@ -7,37 +10,20 @@ load to exactly the preset), so the YAML tree mirrors the source tree: ``model.b
 
 from __future__ import annotations
 
-import os
+import copy
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Literal
 
-import torch
+import yaml
 
-from focusgs_warp.config import ConfigError, from_dict, load_yaml, to_dict
+from focusgs_warp.config import from_dict, load_yaml, to_dict
 from focusgs_warp.data.online import OnlineConfig
-from focusgs_warp.model.focusgs import FocusGS, FocusGSConfig
+from focusgs_warp.data.registry import DataConfig
+from focusgs_warp.model.focusgs import FocusGSConfig
+from focusgs_warp.model.presets import preset, scaled_queries
 from focusgs_warp.train.losses import LossConfig
-from focusgs_warp.train.trainer import TrainerConfig
-
-
-@dataclass(frozen=True)
-class DataConfig:
-    """Where samples come from."""
-
-    root: str = "data/synthetic"
-    """Dataset root (``focusgs data build --out ROOT``, an Omni-Scene / RealEstate10K root, or for the online
-    kind the folder of its USD streets, generated there when missing)."""
-    kind: Literal["synthetic", "omniscene", "re10k", "online"] = "synthetic"
-    """Which loader reads ``root``; "online" renders bins on the training device (``data.online``)."""
-    train_split: str = "train"
-    """Split used by ``focusgs train``."""
-    eval_split: str = "test"
-    """Split used by ``focusgs eval`` unless ``--split`` is given."""
-    resolution: tuple[int, int] | None = None
-    """Resize to (H, W) for the loaders that support it (Omni-Scene bins); None keeps the stored size. The
-    online kind renders at this size (required there)."""
-    online: OnlineConfig = field(default_factory=OnlineConfig)
-    """Settings of the online kind (``focusgs_warp.data.online``)."""
+from focusgs_warp.train.run_checks import check_run_config
+from focusgs_warp.train.trainer_config import TrainerConfig
 
 
 @dataclass(frozen=True)
@@ -51,8 +37,6 @@ class RunConfig:
     row: str = "focusgs"
 
     def __post_init__(self) -> None:
-        from focusgs_warp.train.run_checks import check_run_config
-
         check_run_config(self)
 
 
@@ -61,53 +45,28 @@ def load_run_config(path: str, overrides=()) -> RunConfig:
 
 
 def run_config_from_dict(data: dict) -> RunConfig:
-    return from_dict(RunConfig, data)
+    """The run config of a stored dict (e.g. a checkpoint's), written by this or an earlier version."""
+    return from_dict(RunConfig, migrate_run_config(data))
 
 
-def open_dataset(cfg: DataConfig, split: str):
-    """The torch Dataset of ``split`` (items are :class:`focusgs_warp.data.sample.Sample`)."""
-    if cfg.kind == "online":
-        from focusgs_warp.data.online import open_online
+def migrate_run_config(data: Mapping) -> dict:
+    """A stored run-config dict in today's layout (a copy; today's dicts come back equal).
 
-        if cfg.resolution is None:
-            raise ConfigError("data.resolution: the online data kind needs (H, W), e.g. [224, 400]")
-        return open_online(cfg.online, split, scene_dir=cfg.root, resolution=tuple(cfg.resolution))
-    if not os.path.isdir(cfg.root):
-        raise ConfigError(f"data.root: dataset folder not found: {cfg.root!r} (build one with `focusgs data build`)")
-    if cfg.kind == "synthetic":
-        from focusgs_warp.data.dataset import BenchmarkDataset
-
-        return BenchmarkDataset(cfg.root, split)
-    if cfg.kind == "omniscene":
-        from focusgs_warp.data.nuscenes import OmniSceneBins
-
-        return OmniSceneBins(cfg.root, split=split, resolution=cfg.resolution)
-    from focusgs_warp.data.re10k import Re10kDataset
-
-    return Re10kDataset(cfg.root, stage=split)
-
-
-def model_from_checkpoint(path: str, *, device="cpu") -> tuple[FocusGS, RunConfig, dict]:
-    """Rebuild the model of a ``focusgs train`` checkpoint and load its weights."""
-    from focusgs_warp.train.checkpoint import CheckpointError, read_checkpoint
-
-    ckpt = read_checkpoint(path, map_location="cpu")
-    if not ckpt.get("config"):
-        raise CheckpointError(f"{path}: checkpoint has no run config (was it written by `focusgs train`?)")
-    cfg = run_config_from_dict(ckpt["config"])
-    model = FocusGS(cfg.model, restore=True)
-    model.load_state_dict(ckpt["model"])
-    return model.to(device).eval(), cfg, ckpt
+    Moved fields: ``model.ambiguity.learned_mask_weight`` -> ``loss.learned_mask_weight`` (the weight is
+    the loss's, not the model's; checkpoints written before the query-source refactor have it in the model).
+    """
+    out = copy.deepcopy(dict(data))
+    ambiguity = (out.get("model") or {}).get("ambiguity")
+    if isinstance(ambiguity, dict) and "learned_mask_weight" in ambiguity:
+        weight = ambiguity.pop("learned_mask_weight")
+        loss = out.setdefault("loss", {})
+        if isinstance(loss, dict):
+            loss.setdefault("learned_mask_weight", weight)
+    return out
 
 
 def config_yaml(cfg: RunConfig) -> str:
-    import yaml
-
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)
-
-
-def default_device() -> torch.device:
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 SCALES = {
@@ -131,13 +90,9 @@ that machine: LPIPS is switched off explicitly, not dropped)."""
 
 def run_preset(row: str, scale: str) -> RunConfig:
     """The run config of ``configs/<scale>/<row>.yaml`` (``scripts/make_configs.py`` writes the files)."""
-    from focusgs_warp.model.presets import preset
-
     if scale not in SCALES:
         raise ValueError(f"scale: expected one of {sorted(SCALES)}, got {scale!r}")
     (h, w), trainer, root = SCALES[scale]
-    from focusgs_warp.model.presets import scaled_queries
-
     model = preset(row, scale=scale, n_queries=scaled_queries(60_000, h, w))
     # The paper's objective has LPIPS; at paper scale missing VGG weights are an error, not a dropped term.
     loss = LossConfig(lpips_required=scale == "paper")

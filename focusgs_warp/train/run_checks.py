@@ -7,6 +7,7 @@ pass (e.g. fewer camera embeddings than the dataset has cameras) fails with its 
 from __future__ import annotations
 
 from focusgs_warp.config import ConfigError
+from focusgs_warp.model.presets import ROWS
 
 RIG_CAMERAS = {"synthetic": 6, "omniscene": 6}
 """Input cameras per sample of each dataset kind (nuScenes' six-camera rig)."""
@@ -14,8 +15,6 @@ RIG_CAMERAS = {"synthetic": 6, "omniscene": 6}
 
 def check_run_config(cfg) -> None:
     """Raise :class:`ConfigError` naming the field when ``cfg`` (a ``RunConfig``) cannot train."""
-    from focusgs_warp.model.presets import ROWS
-
     if cfg.row not in ROWS:
         raise ConfigError(f"row: expected one of {', '.join(ROWS)}, got {cfg.row!r}")
     cameras = RIG_CAMERAS.get(cfg.data.kind)

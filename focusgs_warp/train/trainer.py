@@ -42,7 +42,7 @@ import torch
 import torch.nn as nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
-from focusgs_warp.precision import autocast, check_precision
+from focusgs_warp.precision import autocast
 from focusgs_warp.precision import configure as configure_precision
 from focusgs_warp.train import distributed as du
 from focusgs_warp.errors import UserError
@@ -51,89 +51,12 @@ from focusgs_warp.train.checkpoint import (capture_rng_state, checkpoint_path, l
                                            read_checkpoint, remove_temp_files, save_checkpoint)
 from focusgs_warp.train.logging import TrainLogger
 from focusgs_warp.train.schedule import WarmupCosine, param_groups
+from focusgs_warp.train.trainer_config import TrainerConfig
 
 log = logging.getLogger("focusgs_warp.train")
 
 LossFn = Callable[[nn.Module, object], tuple[torch.Tensor, Mapping[str, float]]]
 PreviewFn = Callable[[nn.Module, object], Mapping[str, torch.Tensor]]
-
-
-@dataclass(frozen=True)
-class TrainerConfig:
-    """Options of :class:`Trainer` (validated on construction)."""
-
-    max_steps: int = 1000
-    """Number of optimiser steps of the whole run (a resumed run continues up to it)."""
-    batch_size: int = 1
-    """Samples per step and per rank (the global batch is batch_size * world size)."""
-    lr: float = 1e-4
-    """AdamW learning rate of the non-backbone parameters (paper: 1e-4)."""
-    backbone_lr_mult: float = 0.1
-    """Backbone lr = lr * backbone_lr_mult (paper: 0.1)."""
-    backbone_prefixes: tuple[str, ...] = ("backbone.",)
-    """Parameter-name prefixes that mark the backbone."""
-    weight_decay: float = 0.01
-    """AdamW weight decay of >= 2-D parameters (biases and norm parameters get none)."""
-    warmup_steps: int = 100
-    """Linear warm-up steps (<= max_steps)."""
-    min_lr_ratio: float = 0.1
-    """Cosine decay ends at min_lr_ratio * lr at max_steps."""
-    grad_clip: float = 1.0
-    """Max global L2 norm of the gradients (0 disables clipping; the norm is still logged)."""
-    amp: bool = False
-    """float16 autocast + GradScaler. CUDA only: asking for it on CPU is a ValueError, not a silent no-op."""
-    precision: str = "fp32"
-    """"fp32" or "bf16" (bfloat16 autocast of the networks, TF32 matmuls, no loss scaling; Gaussians, Warp ops
-    and losses stay float32: focusgs_warp.precision). Excludes ``amp``."""
-    log_every: int = 10
-    """Steps between scalar logs (means over the window, averaged over ranks)."""
-    preview_every: int = 500
-    """Steps between preview images from preview_fn (0 disables)."""
-    checkpoint_every: int = 1000
-    """Steps between checkpoints (0: only at the end / on interruption)."""
-    keep_checkpoints: int | None = 3
-    """Keep the newest K step checkpoints in out_dir/checkpoints (None keeps all)."""
-    out_dir: str = "runs/train"
-    """Run folder: checkpoints/, tensorboard/, metrics.jsonl."""
-    seed: int = 0
-    """Seed of python/numpy/torch RNGs (offset by rank) and of the data order."""
-    num_workers: int = 0
-    """DataLoader worker processes (0 loads in the training process; see the module notes on resume)."""
-    device: str = "auto"
-    """"auto", "cpu", "cuda" or "cuda:N" (under torchrun CUDA ranks use cuda:LOCAL_RANK)."""
-    find_unused_parameters: bool = False
-    """DDP option: set when some parameters get no gradient in a step (costs an extra graph traversal)."""
-    progress_bar: bool = True
-    """Show a tqdm bar with loss and it/s on rank 0."""
-    tensorboard: bool = True
-    """Write TensorBoard events (skipped with a warning when tensorboard is not installed)."""
-
-    def __post_init__(self) -> None:
-        ints = {"max_steps": 1, "batch_size": 1, "warmup_steps": 0, "log_every": 1, "preview_every": 0,
-                "checkpoint_every": 0, "seed": 0, "num_workers": 0}
-        for name, minimum in ints.items():
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-                raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
-        if self.keep_checkpoints is not None and (isinstance(self.keep_checkpoints, bool) or
-                                                  not isinstance(self.keep_checkpoints, int) or
-                                                  self.keep_checkpoints < 1):
-            raise ValueError(f"keep_checkpoints: expected an int >= 1 or None, got {self.keep_checkpoints!r}")
-        for name in ("lr", "backbone_lr_mult", "weight_decay", "min_lr_ratio", "grad_clip"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
-                raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
-        if self.lr == 0:
-            raise ValueError("lr: expected a number > 0, got 0")
-        WarmupCosine(self.warmup_steps, self.max_steps, self.min_lr_ratio)  # checks warmup <= max, ratio <= 1
-        for name in ("amp", "find_unused_parameters", "progress_bar", "tensorboard"):
-            if not isinstance(getattr(self, name), bool):
-                raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
-        check_precision(self.precision)
-        if self.amp and self.precision != "fp32":
-            raise ValueError(f"precision: {self.precision!r} excludes amp=True (float16); choose one")
-        if not isinstance(self.out_dir, str) or not self.out_dir:
-            raise ValueError(f"out_dir: expected a non-empty path string, got {self.out_dir!r}")
 
 
 @dataclass(frozen=True)
@@ -228,12 +151,14 @@ class Trainer:
             on resume it is compared with the checkpoint's (:mod:`focusgs_warp.train.resume`).
         extra: plain data stored in every checkpoint's ``extra`` (e.g. ``init_seed``).
         dist_info: from :func:`setup_distributed` (called with ``cfg.device`` when None).
+        migrate_config: upgrades a checkpoint's stored ``config_dict`` to today's layout before the resume
+            comparison (e.g. :func:`focusgs_warp.train.run.migrate_run_config`); None compares it as stored.
     """
 
     def __init__(self, model: nn.Module, train_dataset: Dataset, loss_fn: LossFn, cfg: TrainerConfig, *,
                  collate_fn: Callable | None = None, preview_fn: PreviewFn | None = None,
                  config_dict: Mapping | None = None, extra: Mapping | None = None,
-                 dist_info: du.DistInfo | None = None) -> None:
+                 dist_info: du.DistInfo | None = None, migrate_config: Callable[[Mapping], dict] | None = None) -> None:
         if not isinstance(model, nn.Module):
             raise TypeError(f"model: expected a torch.nn.Module, got {type(model).__name__}")
         if not isinstance(cfg, TrainerConfig):
@@ -245,6 +170,7 @@ class Trainer:
             raise TypeError("loss_fn: expected a callable, got None")
         self.cfg, self.loss_fn, self.preview_fn = cfg, loss_fn, preview_fn
         self.config_dict = dict(config_dict) if config_dict is not None else None
+        self.migrate_config = migrate_config
         self.extra = dict(extra) if extra is not None else {}
         self.info = dist_info if dist_info is not None else du.setup_distributed(cfg.device)
         self.device = self.info.device
@@ -441,16 +367,20 @@ class Trainer:
         return {**self.extra, "steps_per_epoch": self.steps_per_epoch, "world_size": self.info.world_size,
                 "trainer": dataclasses.asdict(self.cfg), "schedule": resume_policy.schedule_to_dict(self.schedule)}
 
+    def _write_checkpoint(self, rngs: list) -> str:
+        """Write the current step's checkpoint with the per-rank RNG states ``rngs`` (rank 0 only)."""
+        return save_checkpoint(checkpoint_path(self.checkpoint_dir, self.step), model=self.model,
+                               optimizer=self.optimizer, scheduler=self.scheduler, scaler=self.scaler,
+                               step=self.step, epoch=self.step // self.steps_per_epoch,
+                               config_dict=self.config_dict, rng=rngs, extra=self._checkpoint_extra(),
+                               keep_last=self.cfg.keep_checkpoints)
+
     def save(self) -> str | None:
         """Write the checkpoint of the current step (collective: every rank must call it)."""
         rngs = du.all_gather_object(capture_rng_state())
         path = None
         if du.is_main_process():
-            path = save_checkpoint(checkpoint_path(self.checkpoint_dir, self.step), model=self.model,
-                                   optimizer=self.optimizer, scheduler=self.scheduler, scaler=self.scaler,
-                                   step=self.step, epoch=self.step // self.steps_per_epoch,
-                                   config_dict=self.config_dict, rng=rngs, extra=self._checkpoint_extra(),
-                                   keep_last=self.cfg.keep_checkpoints)
+            path = self._write_checkpoint(rngs)
         du.barrier()
         self._last_saved = (self.step, path)
         return path
@@ -464,11 +394,7 @@ class Trainer:
         if not du.is_main_process() or self._last_saved[0] == self.step:
             return
         rng = self._rng_at_step if self._rng_at_step is not None else capture_rng_state()
-        path = save_checkpoint(checkpoint_path(self.checkpoint_dir, self.step), model=self.model,
-                               optimizer=self.optimizer, scheduler=self.scheduler, scaler=self.scaler,
-                               step=self.step, epoch=self.step // self.steps_per_epoch,
-                               config_dict=self.config_dict, rng=[rng], extra=self._checkpoint_extra(),
-                               keep_last=self.cfg.keep_checkpoints)
+        path = self._write_checkpoint([rng])
         self._last_saved = (self.step, path)
         log.warning("interrupted: saved %s (step %d)", path, self.step)
 
@@ -476,8 +402,11 @@ class Trainer:
         path = resume_policy.checkpoint_to_resume(self.checkpoint_dir, resume)
         saved = read_checkpoint(path)
         extra = saved.get("extra") or {}
+        saved_config = saved.get("config")
+        if saved_config and self.migrate_config is not None:
+            saved_config = self.migrate_config(saved_config)
         changes = resume_policy.refused_changes(extra.get("trainer"), dataclasses.asdict(self.cfg),
-                                                saved.get("config"), self.config_dict)
+                                                saved_config, self.config_dict)
         resume_policy.check_resume_config(path, changes)  # before anything is restored or written
         loaded = load_checkpoint(path, model=self.model, optimizer=self.optimizer, scheduler=self.scheduler,
                                  scaler=self.scaler, rank=self.info.rank)
@@ -518,4 +447,4 @@ def _check_loss_output(out) -> tuple[torch.Tensor, dict[str, float]]:
     return loss.reshape(()), values
 
 
-__all__ = ["Trainer", "TrainerConfig", "TrainResult", "move_to_device"]
+__all__ = ["Trainer", "TrainResult", "move_to_device"]

@@ -49,7 +49,7 @@ def main(args) -> int:
     import torch
 
     from focusgs_warp.config import ConfigError
-    from focusgs_warp.train.run import default_device
+    from focusgs_warp.restore import default_device
 
     if not 0 <= args.port <= 65535:
         return _fail(f"--port: expected 0..65535, got {args.port}")

@@ -136,7 +136,8 @@ def scene_from_checkpoint(checkpoint: str, *, data: str | None = None, split: st
     """Reconstruct sample ``index`` of ``split`` with a ``focusgs train`` checkpoint (like ``focusgs render``)."""
     import dataclasses
 
-    from focusgs_warp.train.run import model_from_checkpoint, open_dataset
+    from focusgs_warp.data.registry import open_dataset
+    from focusgs_warp.restore import model_from_checkpoint
 
     if not os.path.isfile(checkpoint):
         raise FileNotFoundError(f"--checkpoint: no such file {checkpoint!r}")

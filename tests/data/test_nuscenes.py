@@ -12,6 +12,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from focusgs_warp.data import nuscenes as nu
+from focusgs_warp.data import omniscene as om
 
 H, W = 12, 20  # stored image size of the tiny datasets
 CAMS = nu.CAMERAS
@@ -73,9 +74,9 @@ def _lidar_from_cam(cam: str, frame: int) -> np.ndarray:
 def _write_bins(root, tokens=("sceneA_bin000", "sceneB_bin001")):
     """A tiny Omni-Scene layout; returns {token: {(cam, frame): arrays written}}."""
     rng = np.random.default_rng(0)
-    (root / nu.BIN_VERSION / "bin_infos_3.2m").mkdir(parents=True)
+    (root / om.BIN_VERSION / "bin_infos_3.2m").mkdir(parents=True)
     for split in ("train", "val"):
-        (root / nu.BIN_VERSION / f"bins_{split}_3.2m.json").write_text(json.dumps({"bins": list(tokens)}))
+        (root / om.BIN_VERSION / f"bins_{split}_3.2m.json").write_text(json.dumps({"bins": list(tokens)}))
     written = {}
     for token in tokens:
         info, written[token] = {"sensor_info": {}}, {}
@@ -105,7 +106,7 @@ def _write_bins(root, tokens=("sceneA_bin000", "sceneB_bin001")):
                     path.parent.mkdir(parents=True, exist_ok=True)
                     np.save(path, arrays[key])
             info["sensor_info"][cam] = records
-        with open(root / nu.BIN_VERSION / "bin_infos_3.2m" / f"{token}.pkl", "wb") as fh:
+        with open(root / om.BIN_VERSION / "bin_infos_3.2m" / f"{token}.pkl", "wb") as fh:
             pickle.dump(info, fh)
     return written
 
@@ -126,7 +127,7 @@ def _project(sample_views, P: np.ndarray):
 def test_bin_shapes_order_and_colours(bins):
     """A bin gives 6 inputs and 18 targets of the stored size, in Omni-Scene's order, RGB colours."""
     root, written = bins
-    s = nu.load_bin(root, "sceneA_bin000")
+    s = om.load_bin(root, "sceneA_bin000")
     assert s.inputs.images.shape == (6, H, W, 3) and s.targets.images.shape == (18, H, W, 3)
     assert s.inputs.images.dtype == torch.float32
     order = [(c, f) for c in range(6) for f in (1, 2)] + [(c, 0) for c in range(6)]
@@ -147,7 +148,7 @@ def test_bin_shapes_order_and_colours(bins):
 def test_bin_projection(bins, device):
     """A point back-projected with the written calibration projects to its pixel and depth."""
     root, written = bins
-    s = nu.load_bin(root, "sceneB_bin001").to(device)
+    s = om.load_bin(root, "sceneB_bin001").to(device)
     order = [(c, f) for c in range(6) for f in (1, 2)] + [(c, 0) for c in range(6)]
     for i, (c, f) in enumerate(order):
         arrays = written["sceneB_bin001"][(c, f)]
@@ -161,7 +162,7 @@ def test_bin_projection(bins, device):
 def test_bin_world_frame_orientation(bins):
     """World = LiDAR frame of frame 0: a point 20 m ahead (+y) is in front of FRONT and behind BACK."""
     root, _ = bins
-    s = nu.load_bin(root, "sceneA_bin000")
+    s = om.load_bin(root, "sceneA_bin000")
     pix, z = _project(s.inputs, np.array([0.0, 20.0, 1.5]))
     assert z[0] > 15 and z[3] < -15  # CAM_FRONT sees it, CAM_BACK faces away
     assert abs(pix[0, 0] - _K(0)[0, 2]) < 2.0  # near the FRONT image's centre column
@@ -174,7 +175,7 @@ def test_bin_world_frame_orientation(bins):
 def test_bin_rel_depth_matches_numpy(bins):
     """Targets' relative depth follows Omni-Scene's disparity post-processing exactly."""
     root, written = bins
-    s = nu.load_bin(root, "sceneA_bin000")
+    s = om.load_bin(root, "sceneA_bin000")
     order = [(c, f) for c in range(6) for f in (1, 2)] + [(c, 0) for c in range(6)]
     for i, (c, f) in enumerate(order):
         disp = written["sceneA_bin000"][(c, f)]["disp"].astype(np.float64)
@@ -187,19 +188,19 @@ def test_bin_rel_depth_matches_numpy(bins):
 def test_relative_depth_clamps_far_at_50x():
     """Disparities below max/50 are clamped: the far end sits at 50x the nearest depth."""
     disp = np.array([[10.0, 5.0, 0.1, 0.01]], dtype=np.float32)
-    out = nu.relative_depth_from_disparity(disp)
+    out = om.relative_depth_from_disparity(disp)
     depth = np.array([0.1, 0.2, 5.0, 5.0])  # 1 / max(disp, 10 / 50)
     assert np.allclose(out[0], (depth - 0.1) / 4.9, atol=1e-6)
     with pytest.raises(ValueError, match="constant"):
-        nu.relative_depth_from_disparity(np.full((2, 2), 3.0))
+        om.relative_depth_from_disparity(np.full((2, 2), 3.0))
     with pytest.raises(ValueError, match="my_disp.*>= 0"):
-        nu.relative_depth_from_disparity(np.array([[1.0, -0.5]]), name="my_disp")
+        om.relative_depth_from_disparity(np.array([[1.0, -0.5]]), name="my_disp")
 
 
 def test_bin_resize_rescales_intrinsics(bins):
     """Resizing to half size halves images and Ks, so points still project to (u/2, v/2)."""
     root, written = bins
-    s = nu.load_bin(root, "sceneA_bin000", resolution=(H // 2, W // 2))
+    s = om.load_bin(root, "sceneA_bin000", resolution=(H // 2, W // 2))
     assert s.targets.images.shape == (18, H // 2, W // 2, 3)
     assert s.pseudo_depth.shape == (6, H // 2, W // 2) and s.target_rel_depth.shape == (18, H // 2, W // 2)
     arrays = written["sceneA_bin000"][(2, 0)]
@@ -213,24 +214,24 @@ def test_bin_resize_rescales_intrinsics(bins):
 def test_bin_dataset_and_splits(tmp_path):
     """The Dataset reads a split; val/mini-test follow Omni-Scene's slicing of the val list."""
     _write_bins(tmp_path)
-    ds = nu.OmniSceneBins(tmp_path, split="train", pseudo_depth=False, rel_depth=False)
+    ds = om.OmniSceneBins(tmp_path, split="train", pseudo_depth=False, rel_depth=False)
     assert len(ds) == 2 and ds[1].key == "sceneB_bin001" and ds[1].pseudo_depth is None
     tokens = [f"b{i:03d}" for i in range(30)]
-    (tmp_path / nu.BIN_VERSION / "bins_val_3.2m.json").write_text(json.dumps({"bins": tokens}))
-    assert nu.read_bin_tokens(tmp_path, "val") == ["b000"]
-    assert nu.read_bin_tokens(tmp_path, "mini-test") == ["b000", "b014", "b028"]
-    assert nu.read_bin_tokens(tmp_path, "test") == tokens
+    (tmp_path / om.BIN_VERSION / "bins_val_3.2m.json").write_text(json.dumps({"bins": tokens}))
+    assert om.read_bin_tokens(tmp_path, "val") == ["b000"]
+    assert om.read_bin_tokens(tmp_path, "mini-test") == ["b000", "b014", "b028"]
+    assert om.read_bin_tokens(tmp_path, "test") == tokens
 
 
 def test_bin_asset_paths_any_prefix():
     """Paths re-root after the last samples/ or sweeps/ component, whatever the prefix."""
-    p = nu.bin_asset_paths("/data", "/mnt/samples/nuScenes/sweeps/CAM_BACK/x__CAM_BACK__1.jpg")
+    p = om.bin_asset_paths("/data", "/mnt/samples/nuScenes/sweeps/CAM_BACK/x__CAM_BACK__1.jpg")
     assert str(p.image) == "/data/sweeps_small/CAM_BACK/x__CAM_BACK__1.jpg"
     assert str(p.intrinsics) == "/data/sweeps_param_small/CAM_BACK/x__CAM_BACK__1.json"
     assert str(p.metric_conf) == "/data/sweeps_dptm_small/CAM_BACK/x__CAM_BACK__1_conf.npy"
     assert str(p.rel_disparity) == "/data/sweeps_dpt_small/CAM_BACK/x__CAM_BACK__1.npy"
     with pytest.raises(ValueError, match="no samples/ or sweeps/"):
-        nu.bin_asset_paths("/data", "/elsewhere/CAM_BACK/x.jpg")
+        om.bin_asset_paths("/data", "/elsewhere/CAM_BACK/x.jpg")
 
 
 def _stem(token, cam, f):
@@ -244,7 +245,7 @@ def test_bin_errors_name_the_file(tmp_path, case):
     """Missing or corrupt files raise errors that name the file."""
     _write_bins(tmp_path)
     tok, stem = "sceneA_bin000", _stem("sceneA_bin000", "CAM_BACK", 1)
-    pkl = tmp_path / nu.BIN_VERSION / "bin_infos_3.2m" / f"{tok}.pkl"
+    pkl = tmp_path / om.BIN_VERSION / "bin_infos_3.2m" / f"{tok}.pkl"
     files = {
         "pkl_missing": pkl, "pkl_corrupt": pkl, "image_missing": tmp_path / "sweeps_small/CAM_BACK" / f"{stem}.jpg",
         "image_corrupt": tmp_path / "sweeps_small/CAM_BACK" / f"{stem}.jpg",
@@ -252,7 +253,7 @@ def test_bin_errors_name_the_file(tmp_path, case):
         "param_corrupt": tmp_path / "sweeps_param_small/CAM_BACK" / f"{stem}.json",
         "disp_missing": tmp_path / "sweeps_dpt_small/CAM_BACK" / f"{stem}.npy",
         "disp_shape": tmp_path / "sweeps_dpt_small/CAM_BACK" / f"{stem}.npy",
-        "bins_corrupt": tmp_path / nu.BIN_VERSION / "bins_train_3.2m.json", "pose_missing": pkl,
+        "bins_corrupt": tmp_path / om.BIN_VERSION / "bins_train_3.2m.json", "pose_missing": pkl,
     }
     path = files[case]
     if case.endswith("missing") and case != "pose_missing":
@@ -272,15 +273,15 @@ def test_bin_errors_name_the_file(tmp_path, case):
         err = ValueError
     with pytest.raises(err, match=str(path).replace("\\", "\\\\")):
         if case == "bins_corrupt":
-            nu.OmniSceneBins(tmp_path, split="train")
+            om.OmniSceneBins(tmp_path, split="train")
         else:
-            nu.load_bin(tmp_path, tok)
+            om.load_bin(tmp_path, tok)
 
 
 def test_bin_rejects_bad_resolution(bins):
     """resolution must be None or two positive ints."""
     with pytest.raises(ValueError, match="resolution"):
-        nu.load_bin(bins[0], "sceneA_bin000", resolution=(0, 4))
+        om.load_bin(bins[0], "sceneA_bin000", resolution=(0, 4))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -440,15 +441,15 @@ def test_devkit_and_bin_layouts_agree(tmp_path):
             c2w = lidar_from_global @ _global_from(tables, sd["token"])
             info["sensor_info"][cam].append({"data_path": f"/datasets/nuScenes/{sd['filename']}",
                                              "sensor2lidar_transform": c2w})
-            paths = nu.bin_asset_paths(tmp_path, sd["filename"])
+            paths = om.bin_asset_paths(tmp_path, sd["filename"])
             for p in (paths.image, paths.intrinsics, paths.metric_depth, paths.rel_disparity):
                 p.parent.mkdir(parents=True, exist_ok=True)
             paths.image.write_bytes((tmp_path / sd["filename"]).read_bytes())
             paths.intrinsics.write_text(json.dumps({"camera_intrinsic": _K(c).tolist()}))
-    folder = tmp_path / nu.BIN_VERSION / "bin_infos_3.2m"
+    folder = tmp_path / om.BIN_VERSION / "bin_infos_3.2m"
     folder.mkdir(parents=True)
     (folder / f"{token}.pkl").write_bytes(pickle.dumps(info))
-    a = nu.load_bin(tmp_path, token, pseudo_depth=False, rel_depth=False)
+    a = om.load_bin(tmp_path, token, pseudo_depth=False, rel_depth=False)
     b = nu.sample_from_nuscenes(nu.NuScenesTables(tmp_path, version="v1.0-mini"), "s0_1", resolution=None)
     assert torch.allclose(a.targets.viewmats, b.targets.viewmats, atol=1e-4)
     assert torch.allclose(a.targets.Ks, b.targets.Ks) and torch.equal(a.targets.images, b.targets.images)

@@ -15,7 +15,8 @@ from focusgs_warp.data.online_scenes import (TEST_SEED_START, TRAIN_SEED_START, 
                                              split_scene_seeds)
 from focusgs_warp.data.sample import Sample
 from focusgs_warp.data.usd_mesh import load_usd_mesh
-from focusgs_warp.train.run import DataConfig, open_dataset, run_config_from_dict
+from focusgs_warp.data.registry import DataConfig, open_dataset
+from focusgs_warp.train.run import run_config_from_dict
 from focusgs_warp.train.trainer import move_to_device
 
 SIZE = (56, 100)

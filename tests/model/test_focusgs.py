@@ -5,7 +5,9 @@ import dataclasses
 import pytest
 import torch
 
-from focusgs_warp.model.focusgs import FocusGS, QuerySource
+from focusgs_warp.geometry import project_points
+from focusgs_warp.model.focusgs import FocusGS, Reconstruction
+from focusgs_warp.model.query_sources import QuerySource, sample_anchors
 from focusgs_warp.model.presets import ROWS, preset, scaled_queries
 
 from tiny_model import tiny_config, tiny_sample
@@ -36,19 +38,15 @@ def test_rows_produce_their_gaussian_counts(row):
 
 def test_queries_lie_on_lifted_segments_of_the_manifold():
     """FocusGS anchors are on rays of masked pixels, within Delta of their depth, before refinement."""
-    from focusgs_warp.model import queries
-    from focusgs_warp.model.focusgs import Reconstruction
-    from focusgs_warp.ops import rasterize  # noqa: F401  (ops package import)
-    from focusgs_warp.geometry import project_points
-
     cfg = tiny_config("focusgs", n_queries=500)
     sample = tiny_sample()
     model = FocusGS(cfg).eval()
     with torch.no_grad():
         pix_depth = sample.pseudo_depth
         recon = Reconstruction(base=model(sample).base, depth=pix_depth)
-    anchors = queries.sample_anchors(cfg, recon, sample, torch.Generator().manual_seed(1))
-    assert anchors.shape == (500, 3) and not recon.used_fallback
+    out = sample_anchors(cfg, recon, sample, torch.Generator().manual_seed(1))
+    anchors = out.positions
+    assert anchors.shape == (500, 3) and not out.used_fallback
     uv, z, valid = project_points(anchors, sample.inputs.Ks, sample.inputs.viewmats)
     H, W = 32, 64
     # every anchor projects into some view onto a masked pixel, at a depth within d +- Delta of that pixel
@@ -59,7 +57,7 @@ def test_queries_lie_on_lifted_segments_of_the_manifold():
         xi, yi = x.clamp(0, W - 1), y.clamp(0, H - 1)
         d = pix_depth[v, yi, xi]
         delta = cfg.ambiguity.kappa_rel * d + cfg.ambiguity.kappa_abs
-        ok |= inside & recon.mask[v, yi, xi] & ((z[v] - d).abs() <= delta + 1e-3)
+        ok |= inside & out.mask[v, yi, xi] & ((z[v] - d).abs() <= delta + 1e-3)
     assert ok.float().mean() > 0.99
 
 

@@ -48,7 +48,7 @@ def test_another_seed_gives_other_initial_weights(tmp_path, tiny_dataset):
 
 def test_shipped_demo_checkpoint_without_init_seed_still_loads():
     from focusgs_warp.demo import ASSET
-    from focusgs_warp.train.run import model_from_checkpoint
+    from focusgs_warp.restore import model_from_checkpoint
 
     model, cfg, ckpt = model_from_checkpoint(ASSET)
     assert "init_seed" not in (ckpt.get("extra") or {}) and cfg.row == "focusgs"

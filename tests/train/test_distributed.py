@@ -108,7 +108,8 @@ def _worker(out_dir: str, device: str = "cpu") -> None:
     """
     from torch.utils.data import TensorDataset
 
-    from focusgs_warp.train.trainer import Trainer, TrainerConfig
+    from focusgs_warp.train.trainer import Trainer
+    from focusgs_warp.train.trainer_config import TrainerConfig
 
     info = du.setup_distributed(device)
     torch.manual_seed(100 + info.rank)  # different initial weights per rank: DDP must broadcast rank 0's

@@ -120,8 +120,9 @@ def test_comp_loss_sees_novel_views_with_comp_views_targets():
 
 def test_target_masks_follow_the_rendered_depth_and_holes():
     """Per-target masks: the manifold of the rendered expected depth plus the uncovered pixels."""
-    from focusgs_warp.model.queries import manifold_mask
-    from focusgs_warp.train.objective import Render, target_masks
+    from focusgs_warp.model.query_sources import manifold_mask
+    from focusgs_warp.model.decoder import Render
+    from focusgs_warp.train.objective import target_masks
 
     cfg = tiny_config("focusgs")
     depth = tiny_sample().pseudo_depth

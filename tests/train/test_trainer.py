@@ -16,7 +16,8 @@ from torch.utils.data import Dataset
 
 from focusgs_warp.train.checkpoint import latest_checkpoint, list_checkpoints, read_checkpoint
 from focusgs_warp.train.schedule import WarmupCosine
-from focusgs_warp.train.trainer import Trainer, TrainerConfig, move_to_device
+from focusgs_warp.train.trainer import Trainer, move_to_device
+from focusgs_warp.train.trainer_config import TrainerConfig
 
 
 class Tiny(nn.Module):

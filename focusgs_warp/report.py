@@ -1,20 +1,15 @@
-"""Timing and reporting shared by every ``focusgs bench`` subcommand.
-
-Times are medians over ``repeats`` runs after ``warmup`` runs. On CUDA each run is bracketed by
-``torch.cuda.synchronize`` so the wall clock covers the GPU work; on CPU Warp launches are
-synchronous. Every result row records the device name (the GPU's product name on CUDA).
-"""
+"""Reporting shared by eval, the benchmarks, scripts and notebooks: device names, markdown tables,
+atomic JSON / text files and the versions a result depends on."""
 
 from __future__ import annotations
 
 import json
 import os
 import platform
-import statistics
 import tempfile
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
+import numpy
 import torch
 
 from focusgs_warp.atomic import umask_mode
@@ -27,28 +22,6 @@ def device_name(device: torch.device | str) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
     return f"CPU {platform.processor() or platform.machine()} ({os.cpu_count()} cores)"
-
-
-def synchronize(device: torch.device | str) -> None:
-    device = torch.device(device)
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def time_median_ms(fn: Callable[[], object], *, device, warmup: int = 2, repeats: int = 5) -> dict:
-    """Median/min/max wall time of ``fn()`` in milliseconds (synchronised on CUDA)."""
-    for _ in range(warmup):
-        fn()
-    synchronize(device)
-    samples = []
-    for _ in range(repeats):
-        synchronize(device)
-        start = time.perf_counter()
-        fn()
-        synchronize(device)
-        samples.append((time.perf_counter() - start) * 1e3)
-    return {"median_ms": statistics.median(samples), "min_ms": min(samples), "max_ms": max(samples),
-            "repeats": repeats}
 
 
 def print_table(rows: Sequence[dict], columns: Sequence[str]) -> str:
@@ -97,8 +70,7 @@ def write_text(path: str, text: str) -> None:
 
 def environment() -> dict:
     """Versions that a benchmark result depends on."""
-    import numpy
-    import warp
+    import warp  # optional here: the version only (importing Warp costs a second)
 
     return {
         "python": platform.python_version(),
@@ -109,3 +81,6 @@ def environment() -> dict:
         "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
         "cpu_threads": torch.get_num_threads(),
     }
+
+
+__all__ = ["device_name", "environment", "print_table", "write_json", "write_text"]

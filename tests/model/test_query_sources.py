@@ -1,15 +1,20 @@
-"""Query placement rules of focusgs_warp.model.queries: the clip, the per-pixel budget, tau_g scaling, holes."""
+"""focusgs_warp.model.query_sources: the source table, the mask generators, and the placement rules (the clip,
+the per-pixel budget, tau_g scaling, holes)."""
 
 import dataclasses
 
+import cv2
+import numpy as np
 import pytest
 import torch
 
 from focusgs_warp.geometry import project_points
-from focusgs_warp.model import queries
+from focusgs_warp.model import query_sources
 from focusgs_warp.model.depth_fill import fill_depth_holes
-from focusgs_warp.model.focusgs import AmbiguityConfig, FocusGS, Reconstruction
+from focusgs_warp.model.focusgs import FocusGS, Reconstruction
 from focusgs_warp.model.presets import ROWS, preset
+from focusgs_warp.model.query_sources import (MASKS, AmbiguityConfig, QuerySource, oracle_error_mask, random_mask,
+                                              rgb_edge_mask)
 
 from tiny_model import tiny_config, tiny_sample
 
@@ -19,8 +24,8 @@ def _anchors(cfg, sample, depth, n_queries=4000, seed=0):
     model = FocusGS(cfg).eval()
     with torch.no_grad():
         recon = Reconstruction(base=model(sample).base, depth=depth)
-    anchors = queries.sample_anchors(cfg, recon, sample, torch.Generator().manual_seed(seed))
-    return anchors, recon
+    anchors = query_sources.sample_anchors(cfg, recon, sample, torch.Generator().manual_seed(seed))
+    return anchors.positions, anchors
 
 
 def _sky_sample():
@@ -42,9 +47,9 @@ def test_no_query_lands_beyond_the_clip_depth():
     sample, depth = _sky_sample()
     cfg = tiny_config("focusgs")
     amb = cfg.ambiguity
-    anchors, recon = _anchors(cfg, sample, depth)
-    assert not recon.used_fallback
-    assert not bool(recon.mask[:, :8].any()), "sky pixels must be left out of the query mask"
+    anchors, out = _anchors(cfg, sample, depth)
+    assert not out.used_fallback
+    assert not bool(out.mask[:, :8].any()), "sky pixels must be left out of the query mask"
     far_end = amb.depth_range[1] * (1 + amb.kappa_rel) + amb.kappa_abs
     dist = torch.linalg.vector_norm(anchors - sample.inputs.viewmats.inverse()[:, None, :3, 3], dim=-1).min(0).values
     assert float(dist.max()) < far_end
@@ -63,11 +68,11 @@ def test_pixel_weighting_spreads_queries_per_masked_pixel():
     ratios = {}
     for weighting in ("pixel", "length"):
         c = dataclasses.replace(cfg, ambiguity=dataclasses.replace(cfg.ambiguity, query_weighting=weighting))
-        anchors, recon = _anchors(c, sample, depth, n_queries=20000)
+        anchors, out = _anchors(c, sample, depth, n_queries=20000)
         z = _camera_z(anchors, sample)[0]  # view 0: front camera; its anchors lie in front of it
         uv, _, valid = project_points(anchors, sample.inputs.Ks[:1], sample.inputs.viewmats[:1])
         mine = valid[0] & (uv[0, :, 0] >= 0) & (uv[0, :, 0] < 64) & (uv[0, :, 1] >= 0) & (uv[0, :, 1] < 32)
-        mask0 = recon.mask[0]
+        mask0 = out.mask[0]
         near_px = int((mask0 & (depth[0] < 5)).sum())
         far_px = int((mask0 & (depth[0] > 5)).sum())
         near_q = int((mine & (z < 7)).sum())
@@ -87,10 +92,10 @@ def test_tau_g_scales_with_the_pixel_footprint():
     depth[:, :, 10:] += 0.0
     jump = torch.full((1, 10, 100), 10.0)
     jump[:, :, 50:] = 30.0
-    assert not bool(queries.manifold_mask(depth[:, :, :30], amb).any())
-    assert bool(queries.manifold_mask(jump, amb)[:, :, 49:51].all())
+    assert not bool(query_sources.manifold_mask(depth[:, :, :30], amb).any())
+    assert bool(query_sources.manifold_mask(jump, amb)[:, :, 49:51].all())
     unscaled = dataclasses.replace(amb, tau_g_reference_width=None)
-    assert bool(queries.manifold_mask(depth[:, :, :30], unscaled).any())
+    assert bool(query_sources.manifold_mask(depth[:, :, :30], unscaled).any())
     with pytest.raises(ValueError, match="tau_g_reference_width"):
         AmbiguityConfig(tau_g_reference_width=0)
     with pytest.raises(ValueError, match="query_weighting"):
@@ -127,7 +132,7 @@ def test_pseudo_depth_holes_no_longer_put_gaussians_on_the_camera():
         recon = FocusGS(cfg).eval()(sample)
     hole = recon.depth[:, 20:28, 50:60]
     assert float(hole.min()) > 10.0 * 0.8  # the residual moves depth by at most exp(+-0.2)
-    assert not bool(queries.manifold_mask(recon.depth, cfg.ambiguity)[:, 21:27, 51:59].any())
+    assert not bool(query_sources.manifold_mask(recon.depth, cfg.ambiguity)[:, 21:27, 51:59].any())
     raw = dataclasses.replace(cfg, pixel=dataclasses.replace(cfg.pixel, fill_depth_holes=False))
     torch.manual_seed(0)
     with torch.no_grad():
@@ -149,5 +154,84 @@ def test_depth_init_rows_predict_a_residual_and_the_mask_follows_the_predicted_d
         model.pixel.head[-1].bias[-1] = 3.0  # tanh(3) ~ 1: depth ~ pseudo * exp(0.2) everywhere
         recon = model(sample)
     assert not torch.allclose(recon.depth, sample.pseudo_depth)
-    expect = queries.manifold_mask(recon.depth, cfg.ambiguity) & queries.liftable(recon.depth, cfg.ambiguity)[1]
+    expect = query_sources.manifold_mask(recon.depth, cfg.ambiguity) & query_sources.liftable(recon.depth, cfg.ambiguity)[1]
     assert torch.equal(recon.mask, expect)
+
+
+def test_random_mask_matched_density(device):
+    """random_mask keeps each view's pixel count (or the given density) and is reproducible from a seed."""
+    like = torch.zeros(3, 10, 12, dtype=torch.bool)
+    like[0, :2] = True
+    like[2, :, :5] = True
+    like = like.to(device)
+    a = random_mask(like, generator=torch.Generator().manual_seed(1))
+    b = random_mask(like, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a, b) and a.device == like.device
+    assert a.flatten(1).sum(1).tolist() == like.flatten(1).sum(1).tolist()
+    assert not torch.equal(a, like)
+    d = random_mask(like, density=0.25, generator=torch.Generator().manual_seed(2))
+    assert d.flatten(1).sum(1).tolist() == [30, 30, 30]
+    with pytest.raises(ValueError, match="density"):
+        random_mask(like, density=1.5)
+
+
+def test_rgb_edge_mask_matches_opencv(device):
+    """Edges equal cv2.Canny on the uint8 grey image, dilated by cv2.dilate with the same k."""
+    img = np.zeros((2, 24, 30, 3), np.uint8)
+    img[0, 6:16, 8:20] = (250, 200, 30)
+    img[1, 3:9, 4:27] = (10, 240, 240)
+    img[1, 12:, 10:14] = 128
+    images = torch.from_numpy(img)
+    for k in (1, 3, 5):
+        out = rgb_edge_mask(images.to(device), kernel_size=k).cpu().numpy()
+        for v in range(2):
+            grey = cv2.cvtColor(img[v], cv2.COLOR_RGB2GRAY)
+            expect = cv2.dilate((cv2.Canny(grey, 100, 200) > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+            assert np.array_equal(out[v], expect)
+        assert out.any()
+    as_float = rgb_edge_mask((images.float() / 255).to(device))
+    assert torch.equal(as_float, rgb_edge_mask(images.to(device)))
+    assert not bool(rgb_edge_mask(torch.full((1, 8, 8, 3), 0.5, device=device)).any())
+
+
+def test_oracle_error_mask_top_fraction(device):
+    """The oracle keeps exactly ceil(f * H * W) pixels per view: those of largest mean abs error."""
+    g = torch.Generator().manual_seed(0)
+    gt = torch.rand(2, 8, 10, 3, generator=g)
+    render = gt + torch.randn(2, 8, 10, 3, generator=g) * 0.1
+    mask = oracle_error_mask(render.to(device), gt.to(device), top_fraction=0.15)
+    assert mask.flatten(1).sum(1).tolist() == [12, 12]
+    err = (render - gt).abs().mean(-1).flatten(1)
+    for v in range(2):
+        kept = err[v][mask[v].flatten().cpu()]
+        dropped = err[v][~mask[v].flatten().cpu()]
+        assert float(kept.min()) >= float(dropped.max())
+    ties = oracle_error_mask(torch.ones(1, 2, 3, 1), torch.zeros(1, 2, 3, 1), top_fraction=0.5)
+    assert ties.flatten().tolist() == [True, True, True, False, False, False]
+
+
+def test_generators_bad_input():
+    """Wrong shapes, dtypes and fractions of the mask generators raise naming the argument."""
+    with pytest.raises(ValueError, match="images"):
+        rgb_edge_mask(torch.zeros(1, 4, 4))
+    with pytest.raises(ValueError, match="kernel_size"):
+        rgb_edge_mask(torch.zeros(1, 4, 4, 3), kernel_size=2)
+    with pytest.raises(ValueError, match="top_fraction"):
+        oracle_error_mask(torch.zeros(1, 4, 4, 3), torch.zeros(1, 4, 4, 3), top_fraction=0.0)
+    with pytest.raises(ValueError, match="gt"):
+        oracle_error_mask(torch.zeros(1, 4, 4, 3), torch.zeros(1, 4, 4, 1))
+
+
+def test_every_source_has_a_mask_and_sampling_leaves_the_reconstruction_alone():
+    """MASKS covers every QuerySource; sample_anchors returns Anchors and does not touch the Reconstruction."""
+    assert set(MASKS) == set(QuerySource)
+    cfg = tiny_config("focusgs", n_queries=300)
+    sample = tiny_sample()
+    with torch.no_grad():
+        base = FocusGS(cfg).eval()(sample).base
+    for source in (QuerySource.MANIFOLD, QuerySource.RANDOM_VOLUME, QuerySource.ORACLE):
+        recon = Reconstruction(base=base, depth=sample.pseudo_depth)
+        out = query_sources.sample_anchors(dataclasses.replace(cfg, query_source=source), recon, sample,
+                                           torch.Generator().manual_seed(0))
+        assert out.positions.shape == (300, 3) and out.mask.shape == sample.pseudo_depth.shape, source
+        assert recon.mask is None and recon.n_segments == 0 and not recon.used_fallback, source

@@ -1,0 +1,39 @@
+"""Timing shared by every ``focusgs bench`` subcommand (reporting: :mod:`focusgs_warp.report`).
+
+Times are medians over ``repeats`` runs after ``warmup`` runs. On CUDA each run is bracketed by
+``torch.cuda.synchronize`` so the wall clock covers the GPU work; on CPU Warp launches are
+synchronous. Every result row records the device name (the GPU's product name on CUDA).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+
+def synchronize(device: torch.device | str) -> None:
+    device = torch.device(device)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_median_ms(fn: Callable[[], object], *, device, warmup: int = 2, repeats: int = 5) -> dict:
+    """Median/min/max wall time of ``fn()`` in milliseconds (synchronised on CUDA)."""
+    for _ in range(warmup):
+        fn()
+    synchronize(device)
+    samples = []
+    for _ in range(repeats):
+        synchronize(device)
+        start = time.perf_counter()
+        fn()
+        synchronize(device)
+        samples.append((time.perf_counter() - start) * 1e3)
+    return {"median_ms": statistics.median(samples), "min_ms": min(samples), "max_ms": max(samples),
+            "repeats": repeats}
+
+
+__all__ = ["synchronize", "time_median_ms"]
