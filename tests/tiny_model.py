@@ -36,7 +36,7 @@ def tiny_config(row: str, n_queries=200) -> FocusGSConfig:
     # tiny images: keep tau_g at its 224x400 value (the scaled one would miss the sample's 6 m jump at 64 px)
     cfg = dataclasses.replace(cfg, ambiguity=dataclasses.replace(cfg.ambiguity, tau_g_reference_width=None))
     if cfg.volume is not None:
-        cfg = dataclasses.replace(cfg, volume=VolumeBranchConfig.tiny(pixel_feature_channels=32, channels=16, value_channels=64))
+        cfg = dataclasses.replace(cfg, volume=VolumeBranchConfig.for_tests(pixel_feature_channels=32, channels=16, value_channels=64))
     return cfg
 
 

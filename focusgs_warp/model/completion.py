@@ -269,9 +269,12 @@ class CompletionBlock(nn.Module):
         self.ffn = FFN(in_dims, C, config.ffn_ratio, config.dropout)
         self.norm_ffn = nn.LayerNorm(C)
         self.compensation = StructuralCompensation(config)
+        self.mean_update = config.mean_update
 
-    def forward(self, features, state: Gaussians, embed, cams: dict) -> torch.Tensor:
-        """New query features [Q, C]; ``state`` holds the current means/scales/rotations of the queries."""
+    def forward(self, features, state: Gaussians, embed, cams: dict, anchors: torch.Tensor
+                ) -> tuple[torch.Tensor, Gaussians]:
+        """``(new query features [Q, C], the queries' new Gaussians)``; ``state`` holds the current
+        means/scales/rotations of the queries, ``anchors`` [Q, 3] their anchors (origin of ``mean_update="anchor"``)."""
         if self.self_context is not None:
             # Residual around the conv (GaussianFormer replaces the feature); it keeps "w/o S.A." a clean cut.
             features = self.norm_sc(features + self.self_context(state.means, features))
@@ -279,7 +282,9 @@ class CompletionBlock(nn.Module):
         if self.attention is not None:
             x = self.attention(x, state.means, state.scales, state.quats, pos_embed=embed, **cams)
         features = self.norm_ffn(self.ffn(x))
-        return features
+        origin = anchors if self.mean_update is MeanUpdate.ANCHOR else state.means
+        # The compensation sees the embedding of the geometry the block attended from.
+        return features, self.compensation(features, embed, origin)
 
 
 @dataclass
@@ -347,10 +352,7 @@ class TargetedCompletion(nn.Module):
         for i, block in enumerate(self.blocks):
             if i > 0:
                 embed = self.anchor_embed(state.means, state.scales, state.quats)
-            features = block(features, state, embed, cams)
-            origin = anchors if cfg.mean_update is MeanUpdate.ANCHOR else state.means
-            # The decoder sees the embedding of the geometry the block attended from.
-            state = block.compensation(features, embed, origin)
+            features, state = block(features, state, embed, cams, anchors)
             outputs.append(state)
         union = None if base is None else Gaussians.cat([base, state])
         return CompletionOutput(gaussians=state, blocks=outputs, features=features, union=union)

@@ -30,7 +30,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
-from focusgs_warp.checks import check_tensor
+from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
 from focusgs_warp.geometry import pixel_rays, plucker_rays
 from focusgs_warp.model.depth_fill import fill_depth_holes
 from focusgs_warp.model.gaussians import Gaussians
@@ -40,16 +40,6 @@ ATTN_SCOPES = ("joint", "view")
 
 HEAD_CHANNELS = {"offset": 3, "opacity": 1, "scale": 3, "rotation": 4, "rgb": 3}
 """Per-pixel head outputs in channel order (a depth channel follows when depth is predicted)."""
-
-
-def _positive_int(name: str, value) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name}: expected a positive int, got {value!r}")
-
-
-def _positive_float(name: str, value) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or value == float("inf"):
-        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -117,16 +107,16 @@ class PixelBranchConfig:
             elif not isinstance(value, tuple):
                 raise TypeError(f"{name}: expected a tuple of ints, got {type(value).__name__}")
         for name in ("in_channels", "channels", "num_views", "num_heads", "norm_groups"):
-            _positive_int(name, getattr(self, name))
+            check_positive_int(name, getattr(self, name))
         for name in ("depth_residual_max", "depth_input_scale", "depth_near", "depth_scale", "scale_base"):
-            _positive_float(name, getattr(self, name))
+            check_finite_float(name, getattr(self, name), minimum=0.0, strict=True)
         for name in ("use_depth_init", "depth_residual", "fill_depth_holes", "rgb_skip", "grad_checkpointing"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
         if not self.unet_channels:
             raise ValueError("unet_channels: expected at least one level")
         for w in self.unet_channels:
-            _positive_int("unet_channels", w)
+            check_positive_int("unet_channels", w)
             if w % self.norm_groups:
                 raise ValueError(f"unet_channels: width {w} is not divisible by norm_groups={self.norm_groups}")
         if len(self.attn_sr_ratios) != len(self.unet_channels):
@@ -326,7 +316,7 @@ class PixelBranch(nn.Module):
 
     def _check_inputs(self, features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids):
         for name, value in (("height", height), ("width", width)):
-            _positive_int(name, value)
+            check_positive_int(name, value)
         dims: dict[str, int] = {}
         check_tensor("features", features, ("V", self.config.in_channels, "h", "w"), dims=dims)
         check_tensor("Ks", Ks, ("V", 3, 3), dims=dims)

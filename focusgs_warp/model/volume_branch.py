@@ -136,8 +136,9 @@ class VolumeBranchConfig:
                 check_positive_int(name, getattr(self, name))
 
     @classmethod
-    def tiny(cls, **overrides) -> "VolumeBranchConfig":
-        """A CPU-test-sized config (8 x 8 x 4 grid over 8 x 8 x 3 m, 16 channels)."""
+    def for_tests(cls, **overrides) -> "VolumeBranchConfig":
+        """A CPU-test-sized config (8 x 8 x 4 grid over 8 x 8 x 3 m, 16 channels); not the "tiny" scale of
+        :mod:`focusgs_warp.model.presets`, whose volume is 48 x 48 x 16."""
         kw = dict(grid=(8, 8, 4), pc_range=(-4.0, -4.0, -1.0, 4.0, 4.0, 2.0), channels=16, n_layers=2, n_cross_layers=1,
                   num_heads=2, pillar_points=(2, 2, 2), image_points=(4, 4, 4), hybrid_anchors=2, hybrid_points=2,
                   ffn_dims=32, dropout=0.0, pos_dims=(6, 6, 4), pixel_feature_channels=8, decoder_chunk=64)

@@ -46,7 +46,7 @@ def test_count_formula_at_full_size_without_running():
 
 def test_tiny_forward_shapes_and_bounds(device):
     """Tiny config: N = H W Z g valid Gaussians, means within centre +- 2 voxel sizes, planes shaped per axis."""
-    cfg = VolumeBranchConfig.tiny()
+    cfg = VolumeBranchConfig.for_tests()
     m = VolumeBranch(cfg).to(device)
     with torch.no_grad():  # push tanh / sigmoid towards saturation so the bounds are exercised
         m.decoder.head.bias.normal_(0.0, 4.0)
@@ -82,7 +82,7 @@ def test_plane_queries_project_onto_their_own_cells():
 
 def test_fusion_matches_loop_scatter_mean():
     """Plane scatter-means equal a loop over points; points outside pc_range are dropped."""
-    cfg = VolumeBranchConfig.tiny()
+    cfg = VolumeBranchConfig.for_tests()
     pm = torch.rand(60, 3) * torch.tensor([10.0, 10.0, 4.0]) - torch.tensor([5.0, 5.0, 1.5])
     pf = torch.randn(60, 8)
     got = fuse_pixel_features(cfg, pm, pf)
@@ -105,7 +105,7 @@ def test_decoder_chunking_and_checkpoint_do_not_change_results():
     results = []
     for chunk, ckpt in ((1, False), (1 << 20, False), (70, True)):
         torch.manual_seed(3)
-        cfg = VolumeBranchConfig.tiny(decoder_chunk=chunk, decoder_checkpoint=ckpt)
+        cfg = VolumeBranchConfig.for_tests(decoder_chunk=chunk, decoder_checkpoint=ckpt)
         m = VolumeBranch(cfg)
         torch.manual_seed(4)
         maps, Ks, vm, pm, pf = _inputs("cpu", cfg)
@@ -119,7 +119,7 @@ def test_decoder_chunking_and_checkpoint_do_not_change_results():
 
 def test_gradients_reach_every_parameter():
     """A loss on every output field sends a nonzero gradient to every parameter tensor."""
-    cfg = VolumeBranchConfig.tiny()
+    cfg = VolumeBranchConfig.for_tests()
     m = VolumeBranch(cfg)
     with torch.no_grad():  # zero-initialised attention weights block the camera-encoder gradient at init
         for layer in m.layers:
@@ -137,7 +137,7 @@ def test_gradients_reach_every_parameter():
 @pytest.mark.parametrize("n_cross", [0, 1])
 def test_images_matter_only_with_cross_attention(n_cross):
     """The output depends on the image features exactly when some layer cross-attends to them."""
-    m = VolumeBranch(VolumeBranchConfig.tiny(n_cross_layers=n_cross)).eval()
+    m = VolumeBranch(VolumeBranchConfig.for_tests(n_cross_layers=n_cross)).eval()
     maps, Ks, vm, _, _ = _inputs("cpu", m.config)
     a = m(maps, Ks, vm, image_size=IMAGE).gaussians.means
     b = m([maps[0] + torch.randn_like(maps[0])], Ks, vm, image_size=IMAGE).gaussians.means
@@ -154,12 +154,12 @@ def test_images_matter_only_with_cross_attention(n_cross):
 def test_bad_config_names_field(kwargs, field):
     """Invalid config values raise an error naming the field."""
     with pytest.raises((ValueError, TypeError), match=field):
-        VolumeBranchConfig.tiny(**kwargs)
+        VolumeBranchConfig.for_tests(**kwargs)
 
 
 def test_bad_inputs_name_argument():
     """Half the pixel inputs, wrong shapes or a fusion-less config raise errors naming the argument."""
-    cfg = VolumeBranchConfig.tiny()
+    cfg = VolumeBranchConfig.for_tests()
     m = VolumeBranch(cfg)
     maps, Ks, vm, pm, pf = _inputs("cpu", cfg)
     with pytest.raises(ValueError, match="pixel_means"):
@@ -169,5 +169,5 @@ def test_bad_inputs_name_argument():
     with pytest.raises(ValueError, match="feature_maps"):
         m([maps[0][:, :8]], Ks, vm, image_size=IMAGE)
     with pytest.raises(ValueError, match="pixel_features"):
-        no_fusion = VolumeBranch(VolumeBranchConfig.tiny(pixel_feature_channels=None))
+        no_fusion = VolumeBranch(VolumeBranchConfig.for_tests(pixel_feature_channels=None))
         no_fusion(maps, Ks, vm, image_size=IMAGE, pixel_means=pm, pixel_features=pf)
