@@ -11,6 +11,8 @@ import argparse
 import importlib
 import sys
 
+from focusgs_warp.errors import user_error_message
+
 # group -> {subcommand: (module, one-line help)}; a group whose dict has the key "" takes no subcommand.
 COMMANDS: dict[str, dict[str, tuple[str, str]]] = {
     "bench": {
@@ -61,8 +63,6 @@ def _add_command(subparsers, name: str, module: str, help_text: str, *, selected
 def main(argv: list[str] | None = None) -> int:
     """Run one command. A user error (:mod:`focusgs_warp.errors`) prints one line and returns 2; a bug
     keeps its traceback."""
-    from focusgs_warp.errors import user_error_message
-
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(argv).parse_args(argv)
     name = " ".join(p for p in (args.command, getattr(args, "subcommand", None)) if p)

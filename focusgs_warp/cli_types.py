@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from focusgs_warp.model.presets import ROWS
+
 
 def count(minimum: int):
     """An int >= ``minimum``."""
@@ -31,8 +33,6 @@ def size_hw(text: str) -> tuple[int, int]:
 
 def rows(text: str) -> str:
     """Comma-separated rows of :mod:`focusgs_warp.model.presets` (returned unchanged)."""
-    from focusgs_warp.model.presets import ROWS
-
     names = [r.strip() for r in text.split(",") if r.strip()]
     unknown = [r for r in names if r not in ROWS]
     if not names or unknown:

@@ -7,6 +7,7 @@ Unknown keys, wrong types and bad values fail at load time with the full field p
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import enum
 import re
@@ -14,6 +15,8 @@ import types
 import typing
 from collections.abc import Mapping, Sequence
 from typing import Any, TypeVar
+
+import yaml
 
 from focusgs_warp.errors import UserError
 
@@ -63,8 +66,6 @@ def to_dict(cfg) -> dict:
 
 def load_yaml(cls: type[T], path: str, overrides: Sequence[str] = ()) -> T:
     """Load ``cls`` from a YAML file, then apply ``key.sub=value`` overrides (values parsed as YAML)."""
-    import yaml
-
     try:
         with open(path) as f:
             data = yaml.safe_load(f)
@@ -86,10 +87,6 @@ def load_yaml(cls: type[T], path: str, overrides: Sequence[str] = ()) -> T:
 
 def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict:
     """A copy of ``data`` with each ``a.b.c=value`` override set (value parsed as YAML)."""
-    import copy
-
-    import yaml
-
     out = copy.deepcopy(dict(data))
     for item in overrides:
         if "=" not in item:

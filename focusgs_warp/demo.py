@@ -13,6 +13,20 @@ from __future__ import annotations
 
 import argparse
 import os
+import time
+
+import torch
+
+from focusgs_warp.data.build import build_dataset
+from focusgs_warp.data.dataset import BenchmarkDataset
+from focusgs_warp.data.scene_gen import generate_scene
+from focusgs_warp.eval.cli_render import save_views
+from focusgs_warp.eval.compare import save_compare
+from focusgs_warp.eval.evaluate import evaluate_sample
+from focusgs_warp.io import Cameras, export_gaussians, export_ply, validate_stage
+from focusgs_warp.model.decoder import render
+from focusgs_warp.precision import autocast, check_precision, configure
+from focusgs_warp.restore import default_device, model_from_checkpoint
 
 ASSET = os.path.join(os.path.dirname(__file__), "assets", "demo.pt")
 SCENE_SEED = 101
@@ -28,10 +42,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def build_sample(out: str, seed: int, resolution, device):
     """Generate scene ``seed`` and render one bin of it into ``out/data``; returns the Sample."""
-    from focusgs_warp.data.build import build_dataset
-    from focusgs_warp.data.dataset import BenchmarkDataset
-    from focusgs_warp.data.scene_gen import generate_scene
-
     scene = generate_scene(seed, os.path.join(out, f"scene_{seed:04d}.usda"))
     root = os.path.join(out, "data")
     build_dataset([scene], root, split="test", resolution=resolution, samples_per_scene=1, seed=seed,
@@ -40,18 +50,6 @@ def build_sample(out: str, seed: int, resolution, device):
 
 
 def main(args) -> int:
-    import time
-
-    import torch
-
-    from focusgs_warp.eval.cli_render import save_views
-    from focusgs_warp.eval.compare import save_compare
-    from focusgs_warp.precision import autocast, check_precision, configure
-    from focusgs_warp.eval.evaluate import evaluate_sample
-    from focusgs_warp.io import Cameras, export_gaussians, export_ply, validate_stage
-    from focusgs_warp.model.decoder import render
-    from focusgs_warp.restore import default_device, model_from_checkpoint
-
     if not os.path.isfile(args.checkpoint):
         raise SystemExit(f"--checkpoint: file not found: {args.checkpoint}")
     configure(check_precision(args.precision, name="--precision"))

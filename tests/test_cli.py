@@ -2,6 +2,8 @@
 
 import json
 import os
+import subprocess
+import sys
 
 from focusgs_warp.cli import main
 
@@ -55,3 +57,14 @@ def test_demo_reconstructs_with_the_shipped_checkpoint(tmp_path):
     parts = import_gaussians(str(out / "reconstruction.usdc"))
     assert sorted(p.rsplit("/", 1)[-1] for p in parts) == ["Base", "Completion"]
     assert import_ply(str(out / "reconstruction.ply")).count == sum(g.count for g in parts.values())
+
+
+def test_the_parser_imports_only_the_command_on_the_line():
+    """``focusgs --help`` imports no command module (nor torch); ``focusgs eval ...`` imports eval's only."""
+    code = ("import sys; from focusgs_warp.cli import build_parser; build_parser(sys.argv[1:]); "
+            "print(' '.join(sorted(m for m in sys.modules if m.startswith('focusgs_warp.') or m == 'torch')))")
+    bare = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert bare == ["focusgs_warp.cli", "focusgs_warp.errors"]
+    evaluated = subprocess.run([sys.executable, "-c", code, "eval"], capture_output=True, text=True,
+                               check=True).stdout.split()
+    assert "focusgs_warp.eval.cli_eval" in evaluated and "focusgs_warp.train.cli_train" not in evaluated

@@ -10,6 +10,14 @@ from __future__ import annotations
 import argparse
 import math
 
+import torch
+
+from focusgs_warp.bench.timing import time_median_ms
+from focusgs_warp.ops.ambiguity import ambiguity_mask
+from focusgs_warp.ops.lifting import lift_segments
+from focusgs_warp.ops.sampling import sample_queries
+from focusgs_warp.report import device_name, environment, print_table, write_json
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Benchmark flags (cheap: no heavy imports)."""
@@ -27,8 +35,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def synthetic_scene(views: int, height: int, width: int, *, seed: int = 0):
     """``(depth [V,H,W], Ks [V,3,3], viewmats [V,4,4])`` on the CPU: a 1.5 m high camera ring looking out
     (yaw 360/V apart) over a ground plane, a 120 m background and 12 boxes per view at 4-40 m."""
-    import torch
-
     g = torch.Generator().manual_seed(seed)
     fx = 0.55 * width
     Ks = torch.tensor([[fx, 0.0, width / 2], [0.0, fx, height / 2], [0.0, 0.0, 1.0]]).repeat(views, 1, 1)
@@ -59,15 +65,6 @@ def synthetic_scene(views: int, height: int, width: int, *, seed: int = 0):
 
 def main(args: argparse.Namespace) -> int:
     """Time each stage and the whole chain; print a table and write JSON."""
-    import torch
-
-    from focusgs_warp.bench.timing import time_median_ms
-
-    from focusgs_warp.report import device_name, environment, print_table, write_json
-    from focusgs_warp.ops.ambiguity import ambiguity_mask
-    from focusgs_warp.ops.lifting import lift_segments
-    from focusgs_warp.ops.sampling import sample_queries
-
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         print("error: --device cuda requested but CUDA is not available (use --device cpu)")

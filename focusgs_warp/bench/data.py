@@ -15,6 +15,14 @@ Each run uses the next bin index (so the streets and positions vary); timers syn
 from __future__ import annotations
 
 import argparse
+import time
+
+import torch
+
+from focusgs_warp.bench.timing import synchronize, time_median_ms
+from focusgs_warp.data.online import OnlineStreets, parse_resolution
+from focusgs_warp.data.online_scenes import generate_scenes, split_scene_seeds
+from focusgs_warp.report import device_name, environment, print_table, write_json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,8 +40,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _stage_timings(ds, *, device, warmup: int, repeats: int) -> dict[str, dict]:
-    from focusgs_warp.bench.timing import time_median_ms
-
     counter = iter(range(10**9))
     depth = ds.raycast(ds.bin(0))["depth"]
     stages = {
@@ -46,16 +52,6 @@ def _stage_timings(ds, *, device, warmup: int, repeats: int) -> dict[str, dict]:
 
 def main(args: argparse.Namespace) -> int:
     """Time each stage at each resolution; print a table and write JSON."""
-    import time
-
-    import torch
-
-    from focusgs_warp.bench.timing import synchronize
-
-    from focusgs_warp.report import device_name, environment, print_table, write_json
-    from focusgs_warp.data.online import OnlineStreets, parse_resolution
-    from focusgs_warp.data.online_scenes import generate_scenes, split_scene_seeds
-
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         print("error: --device cuda requested but CUDA is not available (use --device cpu)")

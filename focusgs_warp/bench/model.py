@@ -19,11 +19,28 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
+import os
+import resource
 import statistics
+import tempfile
 import time
 from collections import defaultdict
 
+import torch
+
 from focusgs_warp import cli_types
+from focusgs_warp.bench.raster import surround_viewmats
+from focusgs_warp.bench.timing import synchronize, time_median_ms
+from focusgs_warp.config import apply_overrides, from_dict, to_dict
+from focusgs_warp.data.sample import Sample, Views
+from focusgs_warp.model.decoder import render
+from focusgs_warp.model.focusgs import FocusGS, FocusGSConfig
+from focusgs_warp.model.presets import preset, scaled_queries
+from focusgs_warp.precision import autocast, check_precision, configure
+from focusgs_warp.report import device_name, environment, print_table, write_json
+from focusgs_warp.train.losses import FocusGSLoss, LossConfig
+from focusgs_warp.train.objective import Objective
 
 DEFAULT_ROWS = "pixel_baseline,depth_init,focusgs,omni_like"
 STAGES = ("backbone", "pixel", "queries", "completion", "volume", "render")
@@ -50,11 +67,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def synthetic_sample(height: int, width: int, *, device, seed: int = 0):
     """Six surround inputs and 18 targets (3 frames) with random images and a layered pseudo depth."""
-    import torch
-
-    from focusgs_warp.bench.raster import surround_viewmats
-    from focusgs_warp.data.sample import Sample, Views
-
     g = torch.Generator().manual_seed(seed)
     f = 0.79 * width
     K = torch.tensor([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
@@ -69,10 +81,6 @@ def synthetic_sample(height: int, width: int, *, device, seed: int = 0):
 
 
 def _peak_memory_mb(device) -> float:
-    import resource
-
-    import torch
-
     if torch.device(device).type == "cuda":
         return torch.cuda.max_memory_allocated(device) / 2**20
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -82,8 +90,6 @@ class StageTimer:
     """``with timer("name"): ...`` records synchronised wall times [ms] per stage name."""
 
     def __init__(self, device) -> None:
-        from focusgs_warp.bench.timing import synchronize
-
         self.device, self.sync, self.times = device, synchronize, defaultdict(list)
 
     @contextlib.contextmanager
@@ -100,15 +106,8 @@ class StageTimer:
 
 def model_config(row: str, scale: str, height: int, width: int, overrides, weights_dir: str):
     """The row's preset at ``height x width`` with ``overrides``; paper trunks get random weights from a file."""
-    import dataclasses
-    import os
 
-    import torch
     import torchvision
-
-    from focusgs_warp.config import apply_overrides, from_dict, to_dict
-    from focusgs_warp.model.focusgs import FocusGSConfig
-    from focusgs_warp.model.presets import preset, scaled_queries
 
     cfg = preset(row, scale=scale, n_queries=scaled_queries(60_000, height, width))
     if overrides:
@@ -123,11 +122,6 @@ def model_config(row: str, scale: str, height: int, width: int, overrides, weigh
 
 
 def _infer_once(model, sample, precision, stage=None):
-    import torch
-
-    from focusgs_warp.precision import autocast
-    from focusgs_warp.model.decoder import render
-
     with torch.no_grad(), autocast(sample.inputs.images.device, precision):
         recon = model(sample, stage=stage)
         ctx = stage("render") if stage is not None else contextlib.nullcontext()
@@ -137,12 +131,6 @@ def _infer_once(model, sample, precision, stage=None):
 
 
 def bench_inference(model, sample, precision: str, device, warmup: int, repeats: int) -> dict:
-    from focusgs_warp.bench.timing import time_median_ms
-    from focusgs_warp.precision import autocast
-    from focusgs_warp.model.decoder import render
-
-    import torch
-
     timer = StageTimer(device)
     for i in range(warmup + repeats):
         if i == warmup:
@@ -164,13 +152,6 @@ def bench_inference(model, sample, precision: str, device, warmup: int, repeats:
 
 
 def bench_train_step(model, samples, precision: str, device, warmup: int, repeats: int) -> dict:
-    import torch
-
-    from focusgs_warp.bench.timing import synchronize
-    from focusgs_warp.precision import autocast
-    from focusgs_warp.train.losses import FocusGSLoss, LossConfig
-    from focusgs_warp.train.objective import Objective
-
     model.train()
     objective = Objective(FocusGSLoss(LossConfig(lambda_lpips=0.0, lambda_comp_lpips=0.0)).to(device))
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
@@ -202,10 +183,6 @@ def bench_train_step(model, samples, precision: str, device, warmup: int, repeat
 
 
 def bench_row(row: str, precision: str, args, *, scale, height, width, device, repeats, weights_dir) -> dict:
-    import torch
-
-    from focusgs_warp.model.focusgs import FocusGS
-
     torch.manual_seed(0)
     cfg = model_config(row, scale, height, width, args.overrides, weights_dir)
     model = FocusGS(cfg).to(device).eval()
@@ -227,10 +204,6 @@ def bench_row(row: str, precision: str, args, *, scale, height, width, device, r
 
 
 def _parse(args):
-    import torch
-
-    from focusgs_warp.precision import check_precision
-
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device: cuda requested but CUDA is not available (use --device cpu)")
@@ -245,11 +218,6 @@ def _parse(args):
 
 
 def main(args) -> int:
-    import tempfile
-
-    from focusgs_warp.report import device_name, environment, print_table, write_json
-    from focusgs_warp.precision import configure
-
     device, scale, height, width, precisions, repeats = _parse(args)
     rows = []
     with tempfile.TemporaryDirectory() as weights_dir:

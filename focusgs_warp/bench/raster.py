@@ -13,8 +13,16 @@ from __future__ import annotations
 
 import argparse
 import math
+import statistics
+import time
+
+import torch
 
 from focusgs_warp import cli_types
+from focusgs_warp.bench.timing import synchronize, time_median_ms
+from focusgs_warp.geometry import look_at_viewmat
+from focusgs_warp.ops import rasterize
+from focusgs_warp.report import device_name, environment, print_table, write_json
 
 CASES = {
     "a": dict(n=597_600, views=18, width=400, height=224),
@@ -34,10 +42,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def surround_viewmats(views: int, *, dtype, device):
     """World-to-camera matrices of a 6-camera surround rig at 3 positions along +y (z up)."""
-    import torch
-
-    from focusgs_warp.geometry import look_at_viewmat
-
     yaws = [0.0, -55.0, 55.0, 180.0, 110.0, -110.0]
     mats = []
     for i in range(views):
@@ -51,8 +55,6 @@ def surround_viewmats(views: int, *, dtype, device):
 
 
 def random_scene(n: int, views: int, width: int, height: int, *, device, seed: int = 0):
-    import torch
-
     g = torch.Generator().manual_seed(seed)
     means = (torch.rand(n, 3, generator=g) - 0.5) * torch.tensor([60.0, 60.0, 6.0]) + torch.tensor([0, 0, 1.5])
     scene = dict(
@@ -71,9 +73,6 @@ def random_scene(n: int, views: int, width: int, height: int, *, device, seed: i
 
 
 def _time_ours(scene, width, height, device, repeats):
-    from focusgs_warp.bench.timing import time_median_ms
-    from focusgs_warp.ops import rasterize
-
     def fwd():
         return rasterize(**scene, width=width, height=height, check_finite=False)
 
@@ -91,11 +90,6 @@ def _time_ours(scene, width, height, device, repeats):
 
 def _time_backward(setup, device, repeats):
     """Median of backward() alone: each loss is built untimed, then its backward is timed."""
-    import statistics
-    import time
-
-    from focusgs_warp.bench.timing import synchronize
-
     samples = []
     for i in range(repeats + 2):
         loss = setup()
@@ -112,8 +106,6 @@ def _time_backward(setup, device, repeats):
 def _time_gsplat(scene, width, height, device, repeats):
     import gsplat
 
-    from focusgs_warp.bench.timing import time_median_ms
-
     def fwd():
         return gsplat.rasterization(**scene, width=width, height=height, render_mode="RGB+ED", packed=False)
 
@@ -128,10 +120,6 @@ def _time_gsplat(scene, width, height, device, repeats):
 
 
 def main(args) -> int:
-    import torch
-
-    from focusgs_warp.report import device_name, environment, print_table, write_json
-
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     on_gpu = device.type == "cuda"
     repeats = args.repeats or (20 if on_gpu else 3)

@@ -14,6 +14,13 @@ from __future__ import annotations
 import argparse
 import math
 
+import torch
+
+from focusgs_warp.bench.timing import time_median_ms
+from focusgs_warp.ops.sparse_conv import build_voxel_geometry, sparse_conv3d, voxel_pool
+from focusgs_warp.reference.sparse_conv import sparse_conv3d_dense
+from focusgs_warp.report import device_name, environment, print_table, write_json
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cuda", choices=["cpu", "cuda"], help="torch/Warp device")
@@ -33,8 +40,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def shell_points(n: int, *, extent: float, shells: int, seed: int, device, dtype=None):
     """[n, 3] points on ``shells`` thin spheres with centres in an ``extent`` x ``extent`` x 4 m box."""
-    import torch
-
     g = torch.Generator().manual_seed(seed)
     centres = torch.rand(shells, 3, generator=g) * torch.tensor([extent, extent, 4.0])
     radii = 0.5 + 2.5 * torch.rand(shells, generator=g)
@@ -46,12 +51,6 @@ def shell_points(n: int, *, extent: float, shells: int, seed: int, device, dtype
 
 
 def _time_case(pos, k: int, c: int, args, *, dense: bool, algo: str) -> dict:
-    import torch
-
-    from focusgs_warp.bench.timing import time_median_ms
-    from focusgs_warp.ops.sparse_conv import build_voxel_geometry, sparse_conv3d
-    from focusgs_warp.reference.sparse_conv import sparse_conv3d_dense
-
     dev = pos.device
     feats = torch.randn(pos.shape[0], c, device=dev, requires_grad=True)
     w = (torch.randn(k ** 3, c, c, device=dev) / math.sqrt(c * k ** 3)).requires_grad_()
@@ -88,10 +87,6 @@ def _time_spconv(geom, feats, k: int, c: int, tk: dict):
         import spconv.pytorch as spconv  # noqa: PLC0415
     except Exception:  # noqa: BLE001 - any import failure means "not available"
         return None
-    import torch
-
-    from focusgs_warp.bench.timing import time_median_ms
-    from focusgs_warp.ops.sparse_conv import voxel_pool
 
     coords = geom.coords - geom.coords.min(0).values
     shape = (coords.max(0).values + 1).tolist()
@@ -103,10 +98,6 @@ def _time_spconv(geom, feats, k: int, c: int, tk: dict):
 
 
 def main(args) -> int:
-    import torch
-
-    from focusgs_warp.report import device_name, environment, print_table, write_json
-
     if args.device == "cuda" and not torch.cuda.is_available():
         print("sparse-conv bench: CUDA requested but not available")
         return 1

@@ -41,7 +41,11 @@ from focusgs_warp.atomic import umask_mode
 from focusgs_warp.checks import check_positive_int
 from focusgs_warp.data import pseudo_depth as pdepth
 from focusgs_warp.data import rig as rigmod
+from focusgs_warp.data.render_gt import prepare_mesh, render_views
+from focusgs_warp.data.scene_gen import GENERATOR_VERSION, TIME_CODES_PER_SECOND, read_ego_path
+from focusgs_warp.data.usd_mesh import load_usd_mesh
 from focusgs_warp.errors import DataError
+from focusgs_warp.io.usd_open import open_stage
 
 FORMAT_VERSION = "focusgs-synthetic/1"
 BUILDER_VERSION = "focusgs-build/1"
@@ -88,10 +92,6 @@ def _sha256(path: str) -> str:
 
 def _render_sample(stage, ego_path, rig, place: _Placement, *, spp: int, device) -> dict:
     """RGB [18, H, W, 3] float, depth [18, H, W], Ks, viewmats (world) for one bin, target order."""
-    from focusgs_warp.data.render_gt import prepare_mesh, render_views
-    from focusgs_warp.data.scene_gen import TIME_CODES_PER_SECOND
-    from focusgs_warp.data.usd_mesh import load_usd_mesh
-
     poses = [rigmod.ego_to_scene(*ego_path.pose(s)) for s in place.arc]
     s2w = rigmod.scene_to_world(poses[0])
     rgb, depth, viewmats = [], [], []
@@ -186,8 +186,6 @@ def build_dataset(scenes, out_dir, *, split: str, resolution: str = "224x400", s
     """
     from tqdm import tqdm
 
-    from focusgs_warp.data.scene_gen import GENERATOR_VERSION, read_ego_path
-
     if split not in SPLITS:
         raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
     check_positive_int("samples_per_scene", samples_per_scene)
@@ -240,8 +238,6 @@ def build_dataset(scenes, out_dir, *, split: str, resolution: str = "224x400", s
 
 def _open_scenes(scenes) -> list:
     """(path, Usd.Stage) of every scene, checked before anything is written."""
-    from focusgs_warp.io.usd_open import open_stage
-
     scenes = [os.fspath(s) for s in scenes]
     if not scenes:
         raise ValueError("scenes: expected at least one USD scene file")

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import time
 
 from focusgs_warp.cli_types import count, size_hw
+from focusgs_warp.data.build import build_dataset
+from focusgs_warp.data.rig import RESOLUTIONS
 
 
 def _resolution(text: str):
     """'224x400' -> the named rig size; any other 'HxW' -> (H, W) ints."""
-    from focusgs_warp.data.rig import RESOLUTIONS
-
     if text in RESOLUTIONS:
         return text
     return size_hw(text)
@@ -32,10 +33,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    import time
-
-    from focusgs_warp.data.build import build_dataset
-
     start = time.perf_counter()
     manifest = build_dataset(args.scenes, args.out, split=args.split, resolution=args.resolution,
                              samples_per_scene=args.samples_per_scene, seed=args.seed, spp=args.spp,

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 from focusgs_warp.cli_types import count
+from focusgs_warp.data.scene_gen import generate_scene, read_ego_path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -13,10 +15,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    import os
-
-    from focusgs_warp.data.scene_gen import generate_scene, read_ego_path
-
     path = generate_scene(args.seed, args.out)
     ego = read_ego_path(path)
     print(f"wrote {path} ({os.path.getsize(path) / 1024:.0f} KiB, ego path {ego.length:.0f} m)")

@@ -16,6 +16,7 @@ import zipfile
 import numpy as np
 import torch
 
+from focusgs_warp.data.build import FORMAT_VERSION, SPLITS
 from focusgs_warp.data.pseudo_depth import relative_depth_from_disparity
 from focusgs_warp.data.sample import Sample, Views
 from focusgs_warp.errors import DataError
@@ -107,8 +108,6 @@ class BenchmarkDataset(torch.utils.data.Dataset):
     """The samples of ``root/<split>/`` (see ``build.py`` for the format), in manifest order."""
 
     def __init__(self, root, split: str) -> None:
-        from focusgs_warp.data.build import FORMAT_VERSION, SPLITS
-
         if split not in SPLITS:
             raise DataError(f"split: expected one of {SPLITS}, got {split!r}")
         self.split_dir = os.path.join(os.fspath(root), split)

@@ -40,8 +40,15 @@ import numpy as np
 import torch
 
 from focusgs_warp.checks import check_positive_int
+from focusgs_warp.data import pseudo_depth_torch as pdt
 from focusgs_warp.data import rig as rigmod
+from focusgs_warp.data.build import FRAME_GAP_M, PATH_MARGIN_M, _placements, view_names
+from focusgs_warp.data.online_scenes import SPLIT_SEEDS, generate_scenes, seed_in_split, split_scene_seeds
+from focusgs_warp.data.render_gt import PreparedMesh, render_views
 from focusgs_warp.data.sample import Sample, Views
+from focusgs_warp.data.scene_gen import TIME_CODES_PER_SECOND, read_ego_path
+from focusgs_warp.data.usd_mesh import _open, _stage_transform, load_usd_mesh
+from focusgs_warp.runtime import init, stream_scope, warp_device
 
 _RANDOM_BINS = 0x0B1A  # SeedSequence tag of the random placements (keeps them apart from build.py's)
 
@@ -87,8 +94,6 @@ class OnlineConfig:
 
 def open_online(cfg: OnlineConfig, split: Literal["train", "test"], *, scene_dir, resolution) -> "OnlineStreets":
     """The ``split`` of the online kind: generates the split's missing streets into ``scene_dir`` first."""
-    from focusgs_warp.data.online_scenes import generate_scenes, split_scene_seeds
-
     if split not in ("train", "test"):
         raise ValueError(f"split: the online data kind has splits 'train' and 'test', got {split!r}")
     device = cfg.device
@@ -167,11 +172,6 @@ def load_street(path, *, device) -> _Street:
     import warp as wp
     from pxr import Usd, UsdGeom
 
-    from focusgs_warp.data.render_gt import PreparedMesh
-    from focusgs_warp.data.scene_gen import read_ego_path
-    from focusgs_warp.data.usd_mesh import _open, _stage_transform, load_usd_mesh
-    from focusgs_warp.runtime import init, warp_device
-
     init()
     stage = _open(path)
     ego_path = read_ego_path(stage)
@@ -208,9 +208,6 @@ def load_street(path, *, device) -> _Street:
 def move_cars(street: _Street, time_code: float) -> None:
     """Put the street's moving prims at ``time_code`` and refit its BVH (on the device's current stream)."""
     from pxr import Usd, UsdGeom
-
-    from focusgs_warp.data.usd_mesh import _stage_transform
-    from focusgs_warp.runtime import stream_scope
 
     if not street.cars:
         return
@@ -251,8 +248,6 @@ class OnlineStreets(torch.utils.data.Dataset):
     def __init__(self, scenes, *, resolution, split: str | None = None, length: int | None = None,
                  bins_per_scene: int | None = None, seed: int = 0, spp: int = 4, device="cpu",
                  quantize: bool = True) -> None:
-        from focusgs_warp.data.online_scenes import SPLIT_SEEDS, seed_in_split
-
         self.size = parse_resolution(resolution)
         if split is not None and split not in SPLIT_SEEDS:
             raise ValueError(f"split: expected one of {sorted(SPLIT_SEEDS)} or None, got {split!r}")
@@ -287,8 +282,6 @@ class OnlineStreets(torch.utils.data.Dataset):
         self._Ks = torch.from_numpy(self.rig.Ks).float().to(self.device)
 
     def _fixed_bins(self) -> list[Bin]:
-        from focusgs_warp.data.build import _placements
-
         out = []
         for index, street in enumerate(self.streets):
             for p in _placements(street.name, street.ego_path, index, self.bins_per_scene, self.seed):
@@ -300,8 +293,6 @@ class OnlineStreets(torch.utils.data.Dataset):
 
     def bin(self, index: int) -> Bin:
         """The placement of bin ``index`` (no rendering)."""
-        from focusgs_warp.data.build import FRAME_GAP_M, PATH_MARGIN_M
-
         if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
             raise TypeError(f"index: expected an int, got {type(index).__name__}")
         if not -len(self) <= index < len(self):
@@ -323,9 +314,6 @@ class OnlineStreets(torch.utils.data.Dataset):
 
     def raycast(self, b: Bin) -> dict:
         """RGB [18, H, W, 3], depth [18, H, W] (float32, device), Ks, viewmats [18, ...] of a bin, target order."""
-        from focusgs_warp.data.render_gt import render_views
-        from focusgs_warp.data.scene_gen import TIME_CODES_PER_SECOND
-
         street, (h, w) = self.streets[b.street], self.size
         poses = [rigmod.ego_to_scene(*street.ego_path.pose(s)) for s in b.arc]
         s2w = rigmod.scene_to_world(poses[0])
@@ -345,8 +333,6 @@ class OnlineStreets(torch.utils.data.Dataset):
 
     def pseudo_depths(self, depth: torch.Tensor, seed: int) -> dict:
         """Pseudo metric depth / confidence of the 6 inputs and the PCC reference of the 18 targets."""
-        from focusgs_warp.data import pseudo_depth_torch as pdt
-
         gen = torch.Generator(device=self.device).manual_seed(int(seed))
         metric, conf = pdt.pseudo_metric_depth(depth[12:], generator=gen)
         disparity = pdt.pseudo_relative_disparity(depth, generator=gen)
@@ -356,8 +342,6 @@ class OnlineStreets(torch.utils.data.Dataset):
                 "target_rel_depth": pdt.relative_depth_from_disparity(disparity)}
 
     def __getitem__(self, index: int) -> Sample:
-        from focusgs_warp.data.build import view_names
-
         if self.device.type == "cuda" and torch.utils.data.get_worker_info() is not None:
             raise RuntimeError("OnlineStreets on CUDA renders in the training process: use num_workers=0")
         b = self.bin(index)

@@ -17,6 +17,7 @@ import multiprocessing
 import os
 
 from focusgs_warp.checks import check_positive_int
+from focusgs_warp.data.scene_gen import generate_scene
 
 TRAIN_SEED_START = 10_000
 TEST_SEED_START = 1_000_000
@@ -48,8 +49,6 @@ def scene_path(folder, seed: int) -> str:
 
 
 def _generate_one(job: tuple[int, str]) -> str:
-    from focusgs_warp.data.scene_gen import generate_scene
-
     seed, path = job
     return generate_scene(seed, path)
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from focusgs_warp.errors import DataError
+from focusgs_warp.io.usd_open import open_stage
 
 GENERATOR_VERSION = "focusgs-scene-gen/1"
 TIME_CODES_PER_SECOND = 12.0
@@ -399,8 +400,6 @@ def read_ego_path(stage_or_path) -> EgoPath:
 
     stage = stage_or_path
     if not isinstance(stage_or_path, Usd.Stage):
-        from focusgs_warp.io.usd_open import open_stage
-
         stage = open_stage(stage_or_path, what="USD stage")
     data = stage.GetRootLayer().customLayerData.get("focusgs")
     if not data or "egoPath" not in data:

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from focusgs_warp.io.usd_open import open_stage
+
 DEFAULT_COLOR = (0.5, 0.5, 0.5)  # meshes with neither displayColor nor a material
 PREVIEW_SURFACE_DIFFUSE = (0.18, 0.18, 0.18)  # UsdPreviewSurface's own diffuseColor fallback
 
@@ -84,7 +86,6 @@ def _open(path):
 
     if isinstance(path, Usd.Stage):
         return path
-    from focusgs_warp.io.usd_open import open_stage
 
     return open_stage(path, what="USD stage")
 

@@ -3,9 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 
+import torch
+
 from focusgs_warp.cli_types import count
+from focusgs_warp.data.registry import open_dataset
+from focusgs_warp.eval.evaluate import evaluate
+from focusgs_warp.eval.metrics import LpipsMetric
+from focusgs_warp.precision import check_precision, configure
+from focusgs_warp.report import write_json, write_text
+from focusgs_warp.restore import default_device, model_from_checkpoint
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,24 +30,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def lpips_or_none(vgg_weights):
-    from focusgs_warp.eval.metrics import LpipsMetric
-
     metric = LpipsMetric(vgg_weights=vgg_weights)
     return (metric, "") if metric.available else (None, f"unavailable ({metric.reason})")
 
 
 def main(args) -> int:
-    import dataclasses
-
-    import torch
-
-    from focusgs_warp.report import write_json, write_text
-    from focusgs_warp.eval.evaluate import evaluate
-    from focusgs_warp.data.registry import open_dataset
-    from focusgs_warp.restore import default_device, model_from_checkpoint
-
-    from focusgs_warp.precision import check_precision, configure
-
     configure(check_precision(args.precision, name="--precision"))
     device = torch.device(args.device) if args.device else default_device()
     model, cfg, _ = model_from_checkpoint(args.checkpoint, device=device)

@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 
+import numpy as np
+import torch
+
 from focusgs_warp.cli_types import count
+from focusgs_warp.data.registry import open_dataset
+from focusgs_warp.errors import UserError, writing
+from focusgs_warp.model.decoder import render
+from focusgs_warp.restore import default_device, model_from_checkpoint
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -20,7 +28,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def save_views(rgb, names, folder: str) -> list[str]:
     """Write [V, H, W, 3] images in [0, 1] as PNGs (atomically) and a GIF of them; returns the paths."""
     import cv2
-    import numpy as np
     from PIL import Image
 
     os.makedirs(folder, exist_ok=True)
@@ -44,8 +51,6 @@ def save_views(rgb, names, folder: str) -> list[str]:
 
 
 def _write_bytes_atomic(path: str, data: bytes) -> None:
-    from focusgs_warp.errors import writing
-
     tmp = path + ".tmp"
     with writing(path), open(tmp, "wb") as f:
         f.write(data)
@@ -53,15 +58,6 @@ def _write_bytes_atomic(path: str, data: bytes) -> None:
 
 
 def main(args) -> int:
-    import dataclasses
-
-    import torch
-
-    from focusgs_warp.errors import UserError
-    from focusgs_warp.model.decoder import render
-    from focusgs_warp.data.registry import open_dataset
-    from focusgs_warp.restore import default_device, model_from_checkpoint
-
     device = torch.device(args.device) if args.device else default_device()
     model, cfg, _ = model_from_checkpoint(args.checkpoint, device=device)
     data = dataclasses.replace(cfg.data, root=args.data) if args.data else cfg.data

@@ -8,12 +8,14 @@ where completion acts. Depth is the expected depth, colour-mapped with a fixed n
 from __future__ import annotations
 
 import os
+import tempfile
 
 import numpy as np
 import torch
 
 from focusgs_warp.atomic import umask_mode
 from focusgs_warp.data.sample import Sample
+from focusgs_warp.model.decoder import render
 
 
 def _depth_rgb(depth: torch.Tensor) -> np.ndarray:
@@ -31,8 +33,6 @@ def _depth_rgb(depth: torch.Tensor) -> np.ndarray:
 def compare_image(recon, sample: Sample, *, views: list[int] | None = None) -> np.ndarray:
     """uint8 [rows*H, 4*W, 3]: for each target view in ``views`` (default: the novel ones) GT | render |
     depth | where the extra Gaussians act."""
-    from focusgs_warp.model.decoder import render
-
     if views is None:
         views = [i for i, n in enumerate(sample.novel) if n] or list(range(sample.targets.count))
     targets = sample.targets.select(views)
@@ -54,7 +54,6 @@ def compare_image(recon, sample: Sample, *, views: list[int] | None = None) -> n
 
 def save_compare(recon, sample: Sample, path: str, *, views: list[int] | None = None) -> str:
     """Write :func:`compare_image` as a PNG (atomically) and return the path."""
-    import tempfile
 
     from PIL import Image
 

@@ -12,6 +12,11 @@ from __future__ import annotations
 import argparse
 import os
 
+from focusgs_warp.errors import UserError
+from focusgs_warp.io.ply import export_ply, import_ply
+from focusgs_warp.io.usd import export_gaussians, import_gaussians
+from focusgs_warp.model.gaussians import Gaussians
+
 _USD = (".usd", ".usda", ".usdc")
 
 
@@ -28,9 +33,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _read(args) -> dict:
     """Part name -> Gaussians from the input file."""
-    from focusgs_warp.io.ply import import_ply
-    from focusgs_warp.io.usd import import_gaussians
-
     ext = os.path.splitext(args.input)[1].lower()
     if ext == ".ply":
         if args.part is not None or args.time_code is not None:
@@ -53,11 +55,6 @@ def _read(args) -> dict:
 
 
 def main(args: argparse.Namespace) -> int:
-    from focusgs_warp.errors import UserError
-    from focusgs_warp.io.ply import export_ply
-    from focusgs_warp.io.usd import export_gaussians
-    from focusgs_warp.model.gaussians import Gaussians
-
     try:
         parts = _read(args)
         ext = os.path.splitext(args.out)[1].lower()

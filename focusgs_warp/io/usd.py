@@ -27,8 +27,12 @@ import numpy as np
 import torch
 
 from focusgs_warp.checks import check_finite_float
-from focusgs_warp.io.usd_cameras import (Cameras, camera_parameters, prim_names, sequence_cameras,
-                                         usd_camera_to_world, write_cameras)
+from focusgs_warp.io.usd_cameras import (Cameras, camera_parameters, prim_names, sequence_cameras, usd_camera_to_world,
+                                         write_cameras)
+from focusgs_warp.io.usd_checks import validate_stage as _validate
+from focusgs_warp.io.usd_open import UsdReadError
+from focusgs_warp.io.usd_open import open_stage as open_checked
+from focusgs_warp.io.usd_open import pxr_message
 from focusgs_warp.model.gaussians import Gaussians
 
 SH_C0 = 0.28209479177387814
@@ -247,9 +251,6 @@ def open_stage(path):
     """Open a USD file, reloading a layer that this process already holds (files are replaced atomically)."""
     from pxr import Sdf, Tf
 
-    from focusgs_warp.io.usd_open import UsdReadError, pxr_message
-    from focusgs_warp.io.usd_open import open_stage as open_checked
-
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"path: no such USD file {path!r}")
@@ -400,8 +401,6 @@ def compose_stage(scene_usd_path, reconstruction_usd_path, out_path, *,
 
 def validate_stage(path_or_stage, *, strict: bool = False, stock: bool = True) -> list[str]:
     """Problems found by UsdValidation's validators and our ParticleField checks (see usd_checks)."""
-    from focusgs_warp.io.usd_checks import validate_stage as _validate
-
     return _validate(path_or_stage, strict=strict, stock=stock)
 
 

@@ -39,7 +39,7 @@ def validate_stage(path_or_stage, *, strict: bool = False, stock: bool = True) -
     if isinstance(path_or_stage, Usd.Stage):
         stage = path_or_stage
     elif isinstance(path_or_stage, (str, os.PathLike)):
-        from focusgs_warp.io.usd import open_stage
+        from focusgs_warp.io.usd import open_stage  # lazy: usd.py imports this module (validate_stage)
 
         stage = open_stage(path_or_stage)
     else:

@@ -28,12 +28,10 @@ import torch
 from torch import nn
 
 from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
-from focusgs_warp.model.deformable_attention import (
-    MultiViewDeformableAttention,
-    MultiViewDeformableAttentionConfig,
-    ResidualMode,
-)
+from focusgs_warp.model.deformable_attention import (MultiViewDeformableAttention, MultiViewDeformableAttentionConfig,
+                                                     ResidualMode)
 from focusgs_warp.model.gaussians import Gaussians
+from focusgs_warp.ops.sparse_conv import SparseConv3d, build_voxel_geometry
 
 
 class MeanUpdate(str, Enum):
@@ -188,16 +186,12 @@ class SelfContext(nn.Module):
         self.voxel_size, self.kernel = vs, k
         self.custom = factory is not None
         if factory is None:
-            from focusgs_warp.ops.sparse_conv import SparseConv3d
-
             factory = lambda c, kk, v: SparseConv3d(c, c, kk, voxel_size=v)  # noqa: E731
         self.convs = nn.ModuleList(factory(C, k, vs) for _ in range(config.sparse_layers))
 
     def forward(self, positions: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         geometry = positions
         if not self.custom:
-            from focusgs_warp.ops.sparse_conv import build_voxel_geometry
-
             geometry = build_voxel_geometry(positions.detach(), voxel_size=self.voxel_size, kernel_sizes=(self.kernel,))
         x = features
         for i, conv in enumerate(self.convs):

@@ -7,7 +7,22 @@ CPU or CUDA (``--device``, default the best available); multi-GPU / multi-node u
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import signal
 import sys
+
+import torch
+
+from focusgs_warp.config import to_dict
+from focusgs_warp.data.registry import open_dataset
+from focusgs_warp.model.decoder import render
+from focusgs_warp.model.focusgs import FocusGS
+from focusgs_warp.train.distributed import cleanup, setup_distributed
+from focusgs_warp.train.logging import normalize_image
+from focusgs_warp.train.losses import FocusGSLoss
+from focusgs_warp.train.objective import Objective
+from focusgs_warp.train.run import load_run_config, migrate_run_config
+from focusgs_warp.train.trainer import Trainer
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,9 +48,6 @@ def make_loss_fn(objective):
 
 def preview(model, batch) -> dict:
     """First target view's render, its depth and the first input view's query mask."""
-    from focusgs_warp.train.logging import normalize_image
-    from focusgs_warp.model.decoder import render
-
     sample = batch[0]
     recon = model(sample)
     out = render(recon.gaussians, sample.targets.select([0]))
@@ -52,27 +64,12 @@ def build_model(cfg):
     torch seeds its default generator randomly at import, so the seed is set here, before any
     parameter is drawn; every rank draws the same initial weights. Returns ``(model, init_seed)``.
     """
-    import torch
-
-    from focusgs_warp.model.focusgs import FocusGS
-
     init_seed = cfg.trainer.seed
     torch.manual_seed(init_seed)
     return FocusGS(cfg.model), init_seed
 
 
 def main(args) -> int:
-    import dataclasses
-    import signal
-
-    from focusgs_warp.config import to_dict
-    from focusgs_warp.train.distributed import cleanup, setup_distributed
-    from focusgs_warp.train.losses import FocusGSLoss
-    from focusgs_warp.train.objective import Objective
-    from focusgs_warp.data.registry import open_dataset
-    from focusgs_warp.train.run import load_run_config, migrate_run_config
-    from focusgs_warp.train.trainer import Trainer
-
     cfg = load_run_config(args.config, args.overrides)
     if args.device is not None:
         cfg = dataclasses.replace(cfg, trainer=dataclasses.replace(cfg.trainer, device=args.device))

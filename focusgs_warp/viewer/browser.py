@@ -19,6 +19,8 @@ import tempfile
 import time
 import urllib.request
 
+import numpy as np
+
 CANDIDATES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 """Executable names tried, in order, when ``$FOCUSGS_CHROMIUM`` is not set."""
 
@@ -175,8 +177,6 @@ def dismiss_notifications(browser: Browser) -> int:
 
 def mean_abs_diff(a, b) -> float:
     """Mean absolute difference of two uint8 images [H, W, 3] (grey levels, 0..255)."""
-    import numpy as np
-
     return float(np.abs(a.astype(np.int16) - b.astype(np.int16)).mean())
 
 
@@ -245,7 +245,6 @@ def open_viewer(browser: Browser, server, *, timeout: float = 60.0) -> tuple[byt
 def decode_png(data: bytes):
     """A PNG's pixels as uint8 [H, W, 3] (RGB)."""
     import cv2
-    import numpy as np
 
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:

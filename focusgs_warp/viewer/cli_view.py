@@ -11,6 +11,12 @@ import argparse
 import sys
 import time
 
+import torch
+
+from focusgs_warp.config import ConfigError
+from focusgs_warp.restore import default_device
+from focusgs_warp.viewer.load import load_path, scene_from_checkpoint
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("path", nargs="?", default=None,
@@ -34,8 +40,6 @@ def _fail(message: str) -> int:
 
 def load_scene(args):
     """The ViewerScene the arguments name (raises ValueError / FileNotFoundError on bad input)."""
-    from focusgs_warp.viewer.load import load_path, scene_from_checkpoint
-
     if (args.path is None) == (args.checkpoint is None):
         raise ValueError("give either PATH (a .usdc/.usda/.ply reconstruction) or --checkpoint CKPT, "
                          "not both or neither")
@@ -46,11 +50,6 @@ def load_scene(args):
 
 
 def main(args) -> int:
-    import torch
-
-    from focusgs_warp.config import ConfigError
-    from focusgs_warp.restore import default_device
-
     if not 0 <= args.port <= 65535:
         return _fail(f"--port: expected 0..65535, got {args.port}")
     if args.render_size < 16:

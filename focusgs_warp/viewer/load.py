@@ -12,13 +12,19 @@ Bad input raises ValueError / FileNotFoundError with one line that names the pat
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import numpy as np
 import torch
 
+from focusgs_warp.data.registry import open_dataset
+from focusgs_warp.io import import_gaussians, import_ply
+from focusgs_warp.io.usd import open_stage
 from focusgs_warp.io.usd_cameras import OPENCV_TO_USD_CAMERA, Cameras
 from focusgs_warp.model.gaussians import Gaussians
+from focusgs_warp.ops.lifting import lift_segments
+from focusgs_warp.restore import model_from_checkpoint
 from focusgs_warp.viewer.scene import Part, ViewerScene
 
 USD_EXTENSIONS = (".usd", ".usda", ".usdc")
@@ -32,15 +38,11 @@ def load_path(path) -> ViewerScene:
         raise FileNotFoundError(f"{path}: no such file")
     ext = os.path.splitext(path)[1].lower()
     if ext == ".ply":
-        from focusgs_warp.io import import_ply
-
         return ViewerScene(parts={Part.OTHER: import_ply(path)}, title=os.path.basename(path))
     if ext not in USD_EXTENSIONS:
         raise ValueError(f"{path}: expected a .usd/.usda/.usdc reconstruction or an INRIA .ply, "
                          f"got {ext or 'no extension'!r}")
     from pxr import Tf
-
-    from focusgs_warp.io import import_gaussians
 
     try:
         prims = import_gaussians(path)
@@ -64,8 +66,6 @@ def read_usd_cameras(path) -> Cameras | None:
     Returns None when the stage has no cameras.
     """
     from pxr import Usd, UsdGeom
-
-    from focusgs_warp.io.usd import open_stage
 
     stage = open_stage(path)
     time = Usd.TimeCode.EarliestTime()
@@ -104,8 +104,6 @@ def scene_from_reconstruction(recon, sample, config, *, title: str = "", max_seg
         config: the model's FocusGSConfig (the segment half-lengths ``ambiguity.kappa_*``).
         max_segments: segments are lifted from at most this many masked pixels (evenly spread).
     """
-    from focusgs_warp.ops.lifting import lift_segments
-
     views = sample.inputs
     cpu = lambda t: None if t is None else t.detach().cpu()  # noqa: E731
     parts = {Part.BASE: recon.base.detach().to("cpu")}
@@ -134,11 +132,6 @@ def scene_from_reconstruction(recon, sample, config, *, title: str = "", max_seg
 def scene_from_checkpoint(checkpoint: str, *, data: str | None = None, split: str | None = None, index: int = 0,
                           device: torch.device | str = "cpu") -> ViewerScene:
     """Reconstruct sample ``index`` of ``split`` with a ``focusgs train`` checkpoint (like ``focusgs render``)."""
-    import dataclasses
-
-    from focusgs_warp.data.registry import open_dataset
-    from focusgs_warp.restore import model_from_checkpoint
-
     if not os.path.isfile(checkpoint):
         raise FileNotFoundError(f"--checkpoint: no such file {checkpoint!r}")
     model, cfg, _ = model_from_checkpoint(checkpoint, device=device)

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from focusgs_warp.model.gaussians import Gaussians
+from focusgs_warp.ops import rasterize
 
 
 class RenderMode(str, Enum):
@@ -92,8 +93,6 @@ class Frame:
 def render_frame(gaussians: Gaussians | None, viewmat: np.ndarray, K: np.ndarray, width: int, height: int,
                  mode: RenderMode, *, device: torch.device) -> Frame:
     """Render ``gaussians`` (on ``device``) from one camera; black when there are none."""
-    from focusgs_warp.ops import rasterize
-
     start = time.perf_counter()
     if gaussians is None or gaussians.count == 0:
         return Frame(np.zeros((height, width, 3), np.uint8), 0.0, 0)
