@@ -2,8 +2,7 @@
 
 Conventions of ``docs/conventions.md``: world frame = the LiDAR_TOP frame of the bin's centre frame
 (x right, y forward, z up), ``viewmats`` world-to-camera OpenCV, ``Ks`` in pixels, images float32
-[V, H, W, 3] in [0, 1]. The devkit's table layout is read by :mod:`focusgs_warp.data.nuscenes`, which
-also re-exports this module's public names.
+[V, H, W, 3] in [0, 1]. The devkit's table layout is read by :mod:`focusgs_warp.data.nuscenes`.
 
 **Omni-Scene bin layout** (``root`` = Omni-Scene's ``data/nuScenes``)::
 
