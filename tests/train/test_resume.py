@@ -155,3 +155,22 @@ def test_checkpoints_follow_the_umask(tmp_path):
     path = list_checkpoints(tmp_path / "run" / "checkpoints")[-1]
     assert os.stat(path).st_mode & 0o777 == 0o644
     torch.load(path, weights_only=True)
+
+
+def test_resume_compares_the_checkpoint_config_after_migrate_config(tmp_path):
+    """A checkpoint whose stored config has an older layout resumes when ``migrate_config`` maps it to
+    today's; without the migration the moved field is a refused change."""
+    old = {**RUN, "model": {**RUN["model"], "moved": 0.1}}
+    new = {**RUN, "loss": {**RUN["loss"], "moved": 0.1}}
+
+    def migrate(d):
+        d = json.loads(json.dumps(d))
+        d.setdefault("loss", {})["moved"] = d["model"].pop("moved")
+        return d
+
+    Trainer(_model(), Pairs(), mse_loss, _cfg(tmp_path, "run", max_steps=2), config_dict=old).fit()
+    with pytest.raises(ResumeConfigError, match="moved"):
+        Trainer(_model(), Pairs(), mse_loss, _cfg(tmp_path, "run", max_steps=3), config_dict=new).fit(resume=True)
+    result = Trainer(_model(), Pairs(), mse_loss, _cfg(tmp_path, "run", max_steps=3), config_dict=new,
+                     migrate_config=migrate).fit(resume=True)
+    assert result.step == 3
