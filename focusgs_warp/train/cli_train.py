@@ -7,7 +7,22 @@ CPU or CUDA (``--device``, default the best available); multi-GPU / multi-node u
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import signal
 import sys
+
+import torch
+
+from focusgs_warp.config import to_dict
+from focusgs_warp.data.registry import open_dataset
+from focusgs_warp.model.decoder import render
+from focusgs_warp.model.focusgs import FocusGS
+from focusgs_warp.train.distributed import cleanup, setup_distributed
+from focusgs_warp.train.logging import normalize_image
+from focusgs_warp.train.losses import FocusGSLoss
+from focusgs_warp.train.objective import Objective
+from focusgs_warp.train.run import load_run_config, migrate_run_config
+from focusgs_warp.train.trainer import Trainer
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,9 +48,6 @@ def make_loss_fn(objective):
 
 def preview(model, batch) -> dict:
     """First target view's render, its depth and the first input view's query mask."""
-    from focusgs_warp.train.logging import normalize_image
-    from focusgs_warp.train.objective import render
-
     sample = batch[0]
     recon = model(sample)
     out = render(recon.gaussians, sample.targets.select([0]))
@@ -52,10 +64,6 @@ def build_model(cfg):
     torch seeds its default generator randomly at import, so the seed is set here, before any
     parameter is drawn; every rank draws the same initial weights. Returns ``(model, init_seed)``.
     """
-    import torch
-
-    from focusgs_warp.model.focusgs import FocusGS
-
     init_seed = cfg.trainer.seed
     torch.manual_seed(init_seed)
     return FocusGS(cfg.model), init_seed
@@ -70,23 +78,11 @@ def provenance(model, loss) -> dict:
     elif loss.lpips is not None:
         lpips = f"vgg:{cfg.vgg_weights or 'found locally'}"
     else:
-        from focusgs_warp.eval.metrics import LpipsMetric
-
         lpips = f"unavailable: {LpipsMetric(vgg_weights=cfg.vgg_weights).reason}"
     return {"backbone_init": model.backbone.initialisation, "lpips": lpips}
 
 
 def main(args) -> int:
-    import dataclasses
-    import signal
-
-    from focusgs_warp.config import to_dict
-    from focusgs_warp.train.distributed import cleanup, setup_distributed
-    from focusgs_warp.train.losses import FocusGSLoss
-    from focusgs_warp.train.objective import Objective
-    from focusgs_warp.train.run import load_run_config, open_dataset
-    from focusgs_warp.train.trainer import Trainer
-
     cfg = load_run_config(args.config, args.overrides)
     if args.device is not None:
         cfg = dataclasses.replace(cfg, trainer=dataclasses.replace(cfg.trainer, device=args.device))
@@ -98,7 +94,8 @@ def main(args) -> int:
         objective = Objective(loss.to(info.device))
         extra = {"init_seed": init_seed, **provenance(model, loss)}
         trainer = Trainer(model, dataset, make_loss_fn(objective), cfg.trainer, collate_fn=list, preview_fn=preview,
-                          config_dict=to_dict(cfg), extra=extra, dist_info=info)
+                          config_dict=to_dict(cfg), extra=extra, dist_info=info,
+                          migrate_config=migrate_run_config)
         result = trainer.fit(resume=args.resume)
         if result.interrupted:
             name = signal.Signals(result.stop_signal).name
