@@ -15,6 +15,7 @@ import torch
 
 from focusgs_warp.config import to_dict
 from focusgs_warp.data.registry import open_dataset
+from focusgs_warp.eval.metrics import LpipsMetric
 from focusgs_warp.model.decoder import render
 from focusgs_warp.model.focusgs import FocusGS
 from focusgs_warp.train.distributed import cleanup, setup_distributed
