@@ -67,7 +67,8 @@ class LossConfig:
     masked_lpips: str = "masked_image"
     """How the masked LPIPS is formed: "masked_image" or "spatial" (see the module docstring)."""
     comp_views: str = "inputs"
-    """Views of G_comp's own terms: "inputs" (the paper) or "targets" (module docstring)."""
+    """Views of G_comp's own terms: "inputs" (the paper) or "targets" (module docstring). At tiny scale (CPU, step
+    200) "targets" trained to 17.76 dB PSNR vs 19.38 for "inputs" (docs/results/tables_tiny_after_fidelity.md)."""
     comp_depth: str = "robust"
     """Masked depth term: "robust" (default) or "confidence" (weighted, Omni-Scene; module docstring). Measured on
     4 bins at 224x400 (docs/results/query_budget.md): inside the mask the pseudo depth's median relative error is
