@@ -16,6 +16,7 @@ dst = sys.argv[2] if len(sys.argv) > 2 else os.path.join(os.path.dirname(__file_
                                                         "demo.pt")
 ckpt = read_checkpoint(src)
 slim = {"format": FORMAT, "model": ckpt["model"], "config": ckpt["config"], "step": ckpt["step"],
-        "extra": {"resolution": list(ckpt["config"]["data"]["resolution"]), "source": os.path.basename(src)}}
+        "extra": {"resolution": list(ckpt["config"]["data"]["resolution"]), "source": os.path.basename(src),
+                  **{k: v for k, v in (ckpt.get("extra") or {}).items() if k in ("init_seed", "backbone_init", "lpips")}}}
 _atomic_torch_save(slim, dst)
 print(f"wrote {dst} ({os.path.getsize(dst) / 2**20:.1f} MiB, step {ckpt['step']})")
