@@ -72,12 +72,21 @@ def test_another_seed_gives_other_initial_weights(tmp_path, tiny_dataset):
     assert not torch.equal(next(a.parameters()), next(b.parameters()))
 
 
-def test_shipped_demo_checkpoint_without_init_seed_still_loads():
+def test_checkpoint_without_init_seed_still_loads(tmp_path):
+    """Checkpoints written before the seeded initialisation (no extra.init_seed / provenance) load as before;
+    the shipped demo checkpoint records its init seed and provenance."""
     from focusgs_warp.demo import ASSET
     from focusgs_warp.restore import model_from_checkpoint
 
-    model, cfg, ckpt = model_from_checkpoint(ASSET)
-    assert "init_seed" not in (ckpt.get("extra") or {}) and cfg.row == "focusgs"
+    shipped = torch.load(ASSET, map_location="cpu", weights_only=False)
+    assert shipped["extra"]["init_seed"] == 0 and shipped["extra"]["backbone_init"] == "random"
+    old = dict(shipped, extra={"resolution": shipped["extra"]["resolution"]})
+    torch.save(old, tmp_path / "old.pt")
+    model, cfg, ckpt = model_from_checkpoint(str(tmp_path / "old.pt"))
+    assert "init_seed" not in ckpt["extra"] and cfg.row == "focusgs"
+    ref, _, _ = model_from_checkpoint(ASSET)
+    for a, b in zip(model.state_dict().values(), ref.state_dict().values()):
+        assert torch.equal(a, b)
 
 
 def test_sigterm_saves_then_exits_143(tmp_path, tiny_dataset):
