@@ -2,8 +2,9 @@
 
 Pipeline (reference/protocols_and_baselines.md 1.2): stride-4 features -> 3x3 conv, bilinear upsample to
 the input resolution, GELU -> + learnable per-camera embedding + Linear(6 -> C) Plücker ray embedding
--> concat [pseudo-depth / 20, confidence] (with depth init) -> multi-view U-Net whose attention runs over
-the tokens of all V views jointly, with PVT-style spatial reduction of keys/values -> head
+[+ a 7x7 conv of the RGB with ``rgb_skip``] -> concat [pseudo-depth / 20, confidence] (with depth init) ->
+multi-view U-Net whose attention runs, per level, over the tokens of all V views jointly or of each view
+alone (``attn_scopes``), with PVT-style spatial reduction of keys/values -> head
 GroupNorm-GELU-1x1 conv -> offset(3), opacity(1), scale(3), rotation(4), rgb(3)[, depth(1)].
 
 One Gaussian per pixel (537,600 at 6 x 224 x 400), flattened in (view, row, column) order. Centres are
@@ -145,7 +146,7 @@ class PixelBranchConfig:
     def paper(*, use_depth_init: bool = True) -> "PixelBranchConfig":
         """Omni-Scene widths (128, 256, 512, 512), 8 heads, SR (8, 8, 4, 2), C = 128; attention per view at the
         two fine levels (as Omni-Scene's released processor does everywhere) and joint over the views at the
-        two coarse ones, where it is cheap (measured: README, "Speed")."""
+        two coarse ones, where it is cheap (chosen from the cost arithmetic, not yet timed: README, "Speed work")."""
         return PixelBranchConfig(use_depth_init=use_depth_init, attn_scopes=("view", "view", "joint", "joint"))
 
     @staticmethod
@@ -314,7 +315,7 @@ class PixelBranch(nn.Module):
         """Number of Gaussians the branch emits: one per input pixel."""
         return num_views * height * width
 
-    def _check_inputs(self, features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids):
+    def _check_inputs(self, features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids, images):
         for name, value in (("height", height), ("width", width)):
             check_positive_int(name, value)
         dims: dict[str, int] = {}
@@ -327,6 +328,10 @@ class PixelBranch(nn.Module):
             check_tensor("pseudo_depth", pseudo_depth, ("V", height, width), dims=dims, finite=True)
             if pseudo_conf is not None:
                 check_tensor("pseudo_conf", pseudo_conf, ("V", height, width), dims=dims)
+        if self.config.rgb_skip:
+            if images is None:
+                raise ValueError("images: required when config.rgb_skip is True, got None")
+            check_tensor("images", images, ("V", height, width, 3), dims=dims)
         if camera_ids is not None:
             check_tensor("camera_ids", camera_ids, ("V",), dims=dims, dtype=(torch.int64, torch.int32))
             if camera_ids.numel() and (int(camera_ids.min()) < 0 or int(camera_ids.max()) >= self.config.num_views):
@@ -334,7 +339,7 @@ class PixelBranch(nn.Module):
         elif dims["V"] > self.config.num_views:
             raise ValueError(f"features: {dims['V']} views exceed config.num_views={self.config.num_views}")
 
-    def _embed(self, features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids):
+    def _embed(self, features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids, images):
         v = features.shape[0]
         x = F.interpolate(self.feat_conv(features), size=(height, width), mode="bilinear", align_corners=False)
         x = F.gelu(x)
@@ -346,6 +351,8 @@ class PixelBranch(nn.Module):
             camera_ids = torch.arange(v, device=features.device)
         x = x + self.camera_embed(camera_ids.long())[:, :, None, None]
         x = x + self.ray_embed(plucker_rays(origins, dirs).to(self.ray_embed.weight.dtype)).permute(0, 3, 1, 2).to(x.dtype)
+        if self.rgb_conv is not None:
+            x = x + self.rgb_conv(images.permute(0, 3, 1, 2).to(self.rgb_conv.weight.dtype)).to(x.dtype)
         if self.config.use_depth_init:
             conf = torch.ones_like(pseudo_depth) if pseudo_conf is None else pseudo_conf
             depth_in = torch.stack([pseudo_depth / self.config.depth_input_scale, conf], dim=1)
@@ -385,16 +392,11 @@ class PixelBranch(nn.Module):
             camera_ids: camera embedding row per view, [V] int; None means 0..V-1.
             images: the input RGB in [0, 1], [V, H, W, 3]; required with ``rgb_skip``.
         """
-        self._check_inputs(features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids)
+        self._check_inputs(features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids, images)
         if self.config.use_depth_init and self.config.fill_depth_holes:
             pseudo_depth = fill_depth_holes(pseudo_depth)
-        x, origins, dirs = self._embed(features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids)
-        if self.rgb_conv is not None:
-            if images is None:
-                raise ValueError("images: required when config.rgb_skip is True, got None")
-            check_tensor("images", images, (features.shape[0], height, width, 3))
-            rgb = self.rgb_conv(images.permute(0, 3, 1, 2).to(self.rgb_conv.weight.dtype))
-            x = torch.cat([x[:, :self.config.channels] + rgb.to(x.dtype), x[:, self.config.channels:]], dim=1)
+        x, origins, dirs = self._embed(features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids,
+                                       images)
         feats = self.unet(x)
         raw = self.head(feats).permute(0, 2, 3, 1)  # [V, H, W, 14 (+1)]
         with torch.autocast(device_type=raw.device.type, enabled=False):  # Gaussians in full precision

@@ -282,3 +282,24 @@ def test_attn_scopes_config_is_validated_and_used_per_level():
     assert [b.scope for b in blocks] == ["view", "joint"]  # level 0 has no attention in the light config
     mid = [m for m in unet.mid.modules() if isinstance(m, CrossViewAttention)]
     assert [b.scope for b in mid] == ["joint"]
+
+
+def test_rgb_skip_lets_the_full_resolution_image_reach_the_head():
+    """rgb_skip: the same stride-4 features with a different image give different Gaussians (without the
+    skip they cannot); the image is required and checked."""
+    torch.manual_seed(0)
+    cfg = _tiny(rgb_skip=True)
+    model = PixelBranch(cfg).eval()
+    inputs = _inputs(cfg)
+    gen = torch.Generator().manual_seed(3)
+    a, b = torch.rand(V, H, W, 3, generator=gen), torch.rand(V, H, W, 3, generator=gen)
+    with torch.no_grad():
+        colors_a = model(**inputs, images=a).gaussians.colors
+        colors_b = model(**inputs, images=b).gaussians.colors
+        plain = PixelBranch(_tiny()).eval()
+        assert torch.equal(plain(**inputs, images=a).gaussians.colors, plain(**inputs, images=b).gaussians.colors)
+    assert not torch.allclose(colors_a, colors_b)
+    with pytest.raises(ValueError, match="images"):
+        model(**inputs)
+    with pytest.raises(ValueError, match="images"):
+        model(**inputs, images=a[:, :-1])
