@@ -90,14 +90,14 @@ class StageTimer:
     """``with timer("name"): ...`` records synchronised wall times [ms] per stage name."""
 
     def __init__(self, device) -> None:
-        self.device, self.sync, self.times = device, synchronize, defaultdict(list)
+        self.device, self.times = device, defaultdict(list)
 
     @contextlib.contextmanager
     def __call__(self, name: str):
-        self.sync(self.device)
+        synchronize(self.device)
         start = time.perf_counter()
         yield
-        self.sync(self.device)
+        synchronize(self.device)
         self.times[name].append((time.perf_counter() - start) * 1e3)
 
     def medians(self) -> dict[str, float]:
@@ -157,7 +157,7 @@ def bench_train_step(model, samples, precision: str, device, warmup: int, repeat
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5)
     if torch.device(device).type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    times = []
+    times, note = [], None
     try:
         for i in range(warmup + repeats):
             synchronize(device)
@@ -172,14 +172,15 @@ def bench_train_step(model, samples, precision: str, device, warmup: int, repeat
             if i >= warmup:
                 times.append((time.perf_counter() - start) * 1e3)
     except torch.OutOfMemoryError:  # reported as a result: the configuration does not fit this device
-        loss = None
+        note, loss = "out of memory", None  # drop the failed step's graph
         opt.zero_grad(set_to_none=True)
+    finally:
         model.eval()
-        return dict(train_step_ms=None, train_it_per_s=None, train_peak_memory_mb=_peak_memory_mb(device),
-                    train_note="out of memory")
-    model.eval()
+    out = dict(train_step_ms=None, train_it_per_s=None, train_peak_memory_mb=_peak_memory_mb(device))
+    if note is not None:
+        return dict(out, train_note=note)
     step = statistics.median(times)
-    return dict(train_step_ms=step, train_it_per_s=1e3 / step, train_peak_memory_mb=_peak_memory_mb(device))
+    return dict(out, train_step_ms=step, train_it_per_s=1e3 / step)
 
 
 def bench_row(row: str, precision: str, args, *, scale, height, width, device, repeats, weights_dir) -> dict:

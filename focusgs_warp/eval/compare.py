@@ -43,12 +43,11 @@ def compare_image(recon, sample: Sample, *, views: list[int] | None = None) -> n
     rows = []
     for i in range(len(views)):
         gt, rgb = to8(targets.images[i]), to8(full.rgb[i])
-        ed = full.depth[i] / full.alpha[i].clamp_min(1e-6)
         grey = np.repeat(rgb.mean(-1, keepdims=True), 3, -1).astype(np.float32) * 0.6
         if extra is not None:
             act = (extra.alpha[i] > 0.1).cpu().numpy()
             grey[act] = 0.4 * grey[act] + 0.6 * np.array([255.0, 140.0, 0.0])
-        rows.append(np.concatenate([gt, rgb, _depth_rgb(ed), grey.astype(np.uint8)], axis=1))
+        rows.append(np.concatenate([gt, rgb, _depth_rgb(full.expected_depth[i]), grey.astype(np.uint8)], axis=1))
     return np.concatenate(rows, axis=0)
 
 

@@ -14,11 +14,13 @@ from focusgs_warp.ops import rasterize
 
 @dataclass
 class Render:
-    """rgb [V, H, W, 3], accumulated depth and alpha [V, H, W] of one Gaussian set at some views."""
+    """rgb [V, H, W, 3], accumulated depth, alpha and expected depth (depth / alpha, the rasterizer's "ED")
+    [V, H, W] of one Gaussian set at some views."""
 
     rgb: torch.Tensor
     depth: torch.Tensor
     alpha: torch.Tensor
+    expected_depth: torch.Tensor
 
 
 def render(gaussians: Gaussians, views: Views, *, background=None) -> Render:
@@ -26,7 +28,7 @@ def render(gaussians: Gaussians, views: Views, *, background=None) -> Render:
     g = gaussians
     out = rasterize(g.means, g.quats, g.scales, g.opacities, g.colors, views.viewmats, views.Ks,
                     views.width, views.height, background=background, check_finite=False)
-    return Render(rgb=out.rgb, depth=out.depth, alpha=out.alpha)
+    return Render(rgb=out.rgb, depth=out.depth, alpha=out.alpha, expected_depth=out.expected_depth)
 
 
 __all__ = ["Render", "render"]

@@ -191,7 +191,6 @@ def sample_multiview(feature_maps, uvn: torch.Tensor, weights: torch.Tensor) -> 
     active = (weights.detach() != 0).flatten(2).any(-1)  # [Q, V]
     view_of_pair, query_of_pair = active.T.nonzero(as_tuple=True)  # view-major
     per_view = query_of_pair.split(torch.bincount(view_of_pair, minlength=V).tolist())
-    dtype = torch.result_type(feature_maps[0], weights)
     out = None  # accumulated in the sampled values' dtype (float32 under autocast, where grid_sample runs in it)
     for level, fmap in enumerate(feature_maps):
         for v, queries in enumerate(per_view):
@@ -203,10 +202,9 @@ def sample_multiview(feature_maps, uvn: torch.Tensor, weights: torch.Tensor) -> 
             w = weights[queries, v, level].permute(2, 0, 1)[:, None]  # [G, 1, n, P]
             part = (sampled * w).sum(-1).permute(2, 0, 1)
             out = (part.new_zeros(Q, G, C // G) if out is None else out).index_add(0, queries, part)
-    if out is None:  # nothing seen: keep the inputs in the graph (zero gradients, not None)
-        out = 0.0 * (grid.sum() + weights.sum() + sum(f.sum() for f in feature_maps)) * weights.new_zeros(Q, G, C // G)
-    out = out.to(dtype)
-    return out.reshape(Q, C)
+    if out is None:  # nothing seen: zeros that keep the inputs in the graph (zero gradients, not None)
+        out = weights.new_zeros(Q, G, C // G) + 0.0 * (grid.sum() + weights.sum() + sum(f.sum() for f in feature_maps))
+    return out.to(torch.result_type(feature_maps[0], weights)).reshape(Q, C)
 
 
 def _linear_relu_ln(in_dims: int, dims: int, loops: int) -> nn.Sequential:

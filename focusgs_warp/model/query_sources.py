@@ -36,7 +36,7 @@ from focusgs_warp.data.sample import Sample
 from focusgs_warp.model.decoder import render
 from focusgs_warp.ops.ambiguity import ambiguity_mask, check_depth_range, check_kernel_size, dilate_mask
 from focusgs_warp.ops.lifting import lift_segments
-from focusgs_warp.ops.sampling import sample_queries
+from focusgs_warp.ops.sampling import WEIGHTINGS, sample_queries
 
 
 class QuerySource(str, Enum):
@@ -95,8 +95,8 @@ class AmbiguityConfig:
         if self.tau_g_reference_width is not None and (isinstance(self.tau_g_reference_width, bool) or not isinstance(
                 self.tau_g_reference_width, int) or self.tau_g_reference_width < 1):
             raise ValueError(f"tau_g_reference_width: expected a positive int or None, got {self.tau_g_reference_width!r}")
-        if self.query_weighting not in ("pixel", "length"):
-            raise ValueError(f"query_weighting: expected 'pixel' or 'length', got {self.query_weighting!r}")
+        if self.query_weighting not in WEIGHTINGS:
+            raise ValueError(f"query_weighting: expected one of {WEIGHTINGS}, got {self.query_weighting!r}")
         check_finite_float("kappa_rel", self.kappa_rel, minimum=0.0)
         check_finite_float("kappa_abs", self.kappa_abs, minimum=0.0)
         check_finite_float("oracle_top_fraction", self.oracle_top_fraction, minimum=0.0, strict=True)

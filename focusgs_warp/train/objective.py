@@ -4,7 +4,8 @@
   the target images (full L1 + LPIPS).
 - The extra Gaussians alone (G_comp, or the Omni-like volume Gaussians) are rendered at the *input*
   views, where the 2D mask is defined, for the masked terms: masked L1, masked LPIPS and masked depth
-  against the pseudo metric depth, weighted by its confidence (GT depth is never used for training).
+  against the pseudo metric depth (robust or confidence-weighted: ``loss.comp_depth``; GT depth is never
+  used for training).
 - With ``loss.comp_views="targets"`` the extra Gaussians are rendered at every target view too (one launch
   for targets + inputs): the RGB terms use the targets, each with its own mask from the detached G_final
   render (:func:`target_masks`), the depth term stays at the inputs (the only views with pseudo depth).
@@ -51,8 +52,7 @@ def target_masks(config, full: Render, targets: Views, *, volume: bool) -> torch
     (``volume``) it is Omni-Scene's rule on the rendered depth: points inside the volume range.
     """
     with torch.no_grad():
-        alpha = full.alpha.detach().float()
-        depth = full.depth.detach().float() / alpha.clamp_min(1e-6)
+        alpha, depth = full.alpha.detach().float(), full.expected_depth.detach().float()
         if volume:
             return points_in_range(targets, depth, config.volume.pc_range)
         _, valid = liftable(depth, config.ambiguity)

@@ -128,7 +128,7 @@ def test_target_masks_follow_the_rendered_depth_and_holes():
     depth = tiny_sample().pseudo_depth
     alpha = torch.ones_like(depth)
     alpha[0, :4, :4] = 0.1
-    full = Render(rgb=torch.zeros(*depth.shape, 3), depth=depth * alpha, alpha=alpha)
+    full = Render(rgb=torch.zeros(*depth.shape, 3), depth=depth * alpha, alpha=alpha, expected_depth=depth)
     masks = target_masks(cfg, full, tiny_sample().targets, volume=False)
     assert bool(masks[0, :4, :4].all())
     ed = depth.clone()
