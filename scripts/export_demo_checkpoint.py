@@ -9,14 +9,10 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from focusgs_warp.train.checkpoint import FORMAT, _atomic_torch_save, read_checkpoint  # noqa: E402
+from focusgs_warp.train.checkpoint import export_weights  # noqa: E402
 
 src = sys.argv[1]
 dst = sys.argv[2] if len(sys.argv) > 2 else os.path.join(os.path.dirname(__file__), "..", "focusgs_warp", "assets",
                                                         "demo.pt")
-ckpt = read_checkpoint(src)
-slim = {"format": FORMAT, "model": ckpt["model"], "config": ckpt["config"], "step": ckpt["step"],
-        "extra": {"resolution": list(ckpt["config"]["data"]["resolution"]), "source": os.path.basename(src),
-                  **{k: v for k, v in (ckpt.get("extra") or {}).items() if k in ("init_seed", "backbone_init", "lpips")}}}
-_atomic_torch_save(slim, dst)
-print(f"wrote {dst} ({os.path.getsize(dst) / 2**20:.1f} MiB, step {ckpt['step']})")
+slim = export_weights(src, dst)
+print(f"wrote {dst} ({os.path.getsize(dst) / 2**20:.1f} MiB, step {slim['step']})")

@@ -41,15 +41,12 @@ def run(cmd, log, timeout=None):
             return proc.wait()
 
 
-def export_weights(ckpt_path: str, out: str) -> list[str]:
-    import torch
+def export_parts(ckpt_path: str, out: str) -> list[str]:
+    """fp16 weights-only export of ``ckpt_path`` into ``out``, split into <= 15 MiB parts when larger."""
+    from focusgs_warp.train.checkpoint import export_weights
 
-    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-    state = {k: (v.half() if v.is_floating_point() else v) for k, v in ckpt["model"].items()}
-    slim = {"model": state, "config": ckpt["config"], "step": ckpt.get("step"), "extra": ckpt.get("extra", {}),
-            "weights_dtype": "float16"}
     path = os.path.join(out, "weights.pt")
-    torch.save(slim, path)
+    export_weights(ckpt_path, path, half=True)
     size = os.path.getsize(path)
     if size <= PART:
         return [path]
@@ -64,18 +61,14 @@ def export_weights(ckpt_path: str, out: str) -> list[str]:
     return parts
 
 
-def bf16_check(ckpt_path: str, device: str, bins: int) -> dict:
-    """PSNR between fp32 and bf16 renders of the first test bins (same model, same queries)."""
+def bf16_check(model, data, device: str, bins: int) -> dict:
+    """PSNR between fp32 and bf16 renders of the first test bins of ``data`` (same model, same queries)."""
     import torch
 
     from focusgs_warp.eval.metrics import psnr
-    from focusgs_warp.precision import autocast
     from focusgs_warp.model.decoder import render
-    from focusgs_warp.data.registry import open_dataset
-    from focusgs_warp.restore import model_from_checkpoint
+    from focusgs_warp.precision import autocast
 
-    model, cfg, _ = model_from_checkpoint(ckpt_path, device=device)
-    data = open_dataset(cfg.data, "test")
     out = []
     for i in range(min(bins, len(data))):
         s = data[i].to(device)
@@ -109,8 +102,9 @@ def main() -> int:
     py = [sys.executable, "-m", "focusgs_warp.cli"]
     rc = run(py + ["train", *cfg, "--device", a.device, *over], log, timeout=a.minutes * 60)
     train_s = time.time() - t0
-    ckpts = sorted(os.listdir(os.path.join(run_dir, "checkpoints")))
-    ckpt = os.path.join(run_dir, "checkpoints", [c for c in ckpts if c.endswith(".pt")][-1])
+    from focusgs_warp.train.checkpoint import latest_checkpoint
+
+    ckpt = latest_checkpoint(os.path.join(run_dir, "checkpoints"))
     run(py + ["eval", "--checkpoint", ckpt, "--device", a.device, "--out", os.path.join(a.work, f"{a.row}_eval.json")],
         log)
 
@@ -123,13 +117,14 @@ def main() -> int:
     from focusgs_warp.restore import model_from_checkpoint
 
     model, rcfg, _ = model_from_checkpoint(ckpt, device=a.device)
-    sample = open_dataset(rcfg.data, "test")[0].to(a.device)
+    test = open_dataset(rcfg.data, "test")  # the online kind loads its streets once, for both uses below
+    sample = test[0].to(a.device)
     with torch.no_grad():
         save_compare(model(sample), sample, os.path.join(a.out, "compare.png"))
     if a.bf16_check:
-        summary["bf16"] = bf16_check(ckpt, a.device, 4)
+        summary["bf16"] = bf16_check(model, test, a.device, 4)
     if not a.no_weights:
-        summary["weights"] = [os.path.basename(x) for x in export_weights(ckpt, a.out)]
+        summary["weights"] = [os.path.basename(x) for x in export_parts(ckpt, a.out)]
     with open(os.path.join(a.work, f"{a.row}_eval.json")) as f:
         summary["eval"] = json.load(f)
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:

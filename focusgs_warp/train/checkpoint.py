@@ -187,6 +187,24 @@ def _atomic_torch_save(obj: dict, path: str) -> None:
 
 
 
+INFERENCE_EXTRA = ("init_seed", "backbone_init", "lpips")
+"""The ``extra`` entries a weights-only export keeps (what the run used), beside resolution and source."""
+
+
+def export_weights(src: str | os.PathLike, dst: str | os.PathLike, *, half: bool = False) -> dict:
+    """Write ``src`` (a training checkpoint) as weights + run config only, for inference (``model_from_checkpoint``
+    reads it; ``--resume`` cannot): optimizer, schedule and RNG states are dropped, floating weights become
+    float16 with ``half``. Atomic; returns what was written."""
+    ckpt = read_checkpoint(src)
+    model = {k: (v.half() if half and v.is_floating_point() else v) for k, v in ckpt["model"].items()}
+    extra = ckpt.get("extra") or {}
+    slim = {"format": FORMAT, "model": model, "config": ckpt["config"], "step": ckpt["step"],
+            "extra": {"resolution": list(ckpt["config"]["data"]["resolution"]), "source": os.path.basename(src),
+                      **{k: extra[k] for k in INFERENCE_EXTRA if k in extra}}}
+    _atomic_torch_save(slim, os.fspath(dst))
+    return slim
+
+
 def latest_intact_checkpoint(folder: str | os.PathLike) -> tuple[str | None, list[tuple[str, str]]]:
     """The newest checkpoint of ``folder`` that reads completely, and the newer ones skipped, with why.
 
@@ -310,7 +328,8 @@ def load_checkpoint(
 
 
 __all__ = [
-    "FORMAT", "CheckpointError", "LoadedCheckpoint", "capture_rng_state", "checkpoint_path", "latest_checkpoint",
+    "FORMAT", "CheckpointError", "LoadedCheckpoint", "capture_rng_state", "checkpoint_path", "export_weights",
+    "latest_checkpoint",
     "latest_intact_checkpoint", "list_checkpoints", "load_checkpoint", "prune_checkpoints", "read_checkpoint",
     "remove_temp_files", "restore_rng_state",
     "save_checkpoint", "unwrap_model",

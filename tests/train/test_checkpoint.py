@@ -150,3 +150,22 @@ def test_mismatched_objects_raise(tmp_path):
         ck.load_checkpoint(path, model=model, optimizer=torch.optim.SGD(model.parameters(), lr=1.0))
     with pytest.raises(ValueError, match="step"):
         ck.save_checkpoint(tmp_path / "d.pt", model=model, step=-1)
+
+
+def test_export_weights_is_loadable_for_inference_and_keeps_provenance(tmp_path):
+    """export_weights: format, weights (float16 with half) and run config, what the run used; the result loads
+    through model_from_checkpoint and gives the shipped model up to float16 rounding."""
+    from focusgs_warp.demo import ASSET
+    from focusgs_warp.restore import model_from_checkpoint
+    from focusgs_warp.train.checkpoint import export_weights
+
+    dst = tmp_path / "half.pt"
+    slim = export_weights(ASSET, dst, half=True)
+    assert set(slim) == {"format", "model", "config", "step", "extra"}
+    assert all(v.dtype == torch.float16 for v in slim["model"].values() if v.is_floating_point())
+    assert slim["extra"]["init_seed"] == 0 and "backbone_init" in slim["extra"]
+    model, cfg, _ = model_from_checkpoint(str(dst))
+    ref, _, _ = model_from_checkpoint(ASSET)
+    for (name, a), b in zip(model.state_dict().items(), ref.state_dict().values()):
+        if a.is_floating_point():
+            torch.testing.assert_close(a, b.half().float(), rtol=0, atol=0, msg=name)
