@@ -15,7 +15,6 @@ import torch
 
 from focusgs_warp.config import to_dict
 from focusgs_warp.data.registry import open_dataset
-from focusgs_warp.eval.metrics import LpipsMetric
 from focusgs_warp.model.decoder import render
 from focusgs_warp.model.focusgs import FocusGS
 from focusgs_warp.train.distributed import cleanup, setup_distributed
@@ -79,7 +78,7 @@ def provenance(model, loss) -> dict:
     elif loss.lpips is not None:
         lpips = f"vgg:{cfg.vgg_weights or 'found locally'}"
     else:
-        lpips = f"unavailable: {LpipsMetric(vgg_weights=cfg.vgg_weights).reason}"
+        lpips = f"unavailable: {loss.lpips_reason}"
     return {"backbone_init": model.backbone.initialisation, "lpips": lpips}
 
 

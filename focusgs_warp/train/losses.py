@@ -170,9 +170,12 @@ class FocusGSLoss(nn.Module):
             raise TypeError(f"config: expected a LossConfig, got {type(config).__name__}")
         self.config = config
         self.lpips = None
+        self.lpips_reason = ""
+        """Why LPIPS is left out although the config asks for it (empty when it is used or switched off)."""
         if config.uses_lpips:
             metric = LpipsMetric(vgg_weights=config.vgg_weights, required=config.lpips_required)
             self.lpips = metric if metric.available else None
+            self.lpips_reason = metric.reason
 
     @property
     def lpips_available(self) -> bool:
