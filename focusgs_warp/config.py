@@ -1,8 +1,15 @@
-"""Strict loading of frozen config dataclasses from YAML / dicts, with dotted overrides.
+"""Strict loading of frozen config dataclasses from YAML / dicts, with layers and dotted overrides.
 
-Unknown keys, wrong types and bad values fail at load time with the full field path in the message
-(``model.completion.n_queries: expected int, got str``). Nested dataclasses, tuples, lists, enums,
-``Literal`` choices and ``X | None`` are supported; a dataclass's own ``__post_init__`` checks run.
+The type checks of every config live here, once. :func:`from_dict` converts a plain dict (YAML) to a
+dataclass; :func:`check_fields`, called first in a config's ``__post_init__``, applies the same conversion
+to a config built in Python, so both paths give the same errors and the same values (lists become tuples,
+strings enums, ints floats, dicts nested configs; a dict changes only the keys it states of the field's
+default). A config's own ``__post_init__`` then checks only ranges and how its fields relate. Unknown keys, wrong types and bad values fail with the full field path in the
+message (``model.completion.n_queries: expected int, got str``). Nested dataclasses, tuples, lists, enums,
+``Literal`` choices and ``X | None`` are supported.
+
+A composed config (:mod:`focusgs_warp.presets`) is a stack of partial YAML files: :func:`check_layer`
+checks one file on its own (keys and types, naming the file), :func:`merge` puts a layer on top of another.
 """
 
 from __future__ import annotations
@@ -10,6 +17,8 @@ from __future__ import annotations
 import copy
 import dataclasses
 import enum
+import functools
+import os
 import re
 import types
 import typing
@@ -27,18 +36,16 @@ class ConfigError(UserError):
     """A config value or key is invalid; the message starts with the field path."""
 
 
+class ConfigTypeError(ConfigError, TypeError):
+    """A config value has the wrong type (also a ``TypeError``, what Python code building a config expects)."""
+
+
 def from_dict(cls: type[T], data: Mapping[str, Any] | None, *, path: str = "") -> T:
     """Build dataclass ``cls`` from ``data``; missing keys take the defaults, unknown keys fail."""
     if data is None:
         data = {}
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{path or cls.__name__}: expected a mapping, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ConfigError(f"{_join(path, unknown[0])}: unknown key (known: {', '.join(sorted(names))})")
-    kwargs = {k: _convert(hints[k], v, _join(path, k)) for k, v in data.items()}
+    hints, names = _check_keys(cls, data, path)
+    kwargs = {k: _convert(hints[k], _over_default(cls, k, v), _join(path, k)) for k, v in data.items()}
     try:
         return cls(**kwargs)
     except ConfigError:
@@ -48,6 +55,48 @@ def from_dict(cls: type[T], data: Mapping[str, Any] | None, *, path: str = "") -
         if field_name in names:  # "kernel_size: expected ..." -> "model.ambiguity.kernel_size: expected ..."
             raise ConfigError(_join(path, str(exc))) from exc
         raise ConfigError(f"{path or cls.__name__}: {exc}") from exc
+
+
+def check_fields(cfg) -> None:
+    """Type-check and convert the fields of ``cfg`` (a frozen dataclass) as :func:`from_dict` does.
+
+    Call it first in ``__post_init__``: a config built in Python (``PixelBranchConfig(unet_channels=[32, 64])``,
+    ``dataclasses.replace(cfg, query_source="oracle")``) then holds the values the loader would build, or
+    fails with the loader's message naming the field.
+    """
+    hints, _ = _fields(type(cfg))
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        converted = _convert(hints[f.name], _over_default(type(cfg), f.name, value), f.name)
+        if converted is not value:
+            object.__setattr__(cfg, f.name, converted)
+
+
+def check_layer(cls: type, data: Mapping[str, Any] | None, *, path: str = "") -> None:
+    """Check one layer of a composed config (a partial mapping of ``cls``) on its own: every key is a field
+    and every value has its field's type. Nothing is built, so a layer may leave anything out, and checks
+    that relate several fields wait until the layers are merged."""
+    if data is None:
+        return
+    hints, _ = _check_keys(cls, data, path)
+    for key, value in data.items():
+        section = _section(hints[key])
+        if section is not None and isinstance(value, Mapping):
+            check_layer(section, value, path=_join(path, key))
+        else:
+            _convert(hints[key], value, _join(path, key))
+
+
+def merge(base: Mapping[str, Any], layer: Mapping[str, Any]) -> dict:
+    """``base`` with ``layer`` on top (copies): mappings merge key by key; any other value of ``layer`` (a
+    number, a list, ``null``) replaces what ``base`` had, so ``completion: null`` removes a whole section."""
+    out = copy.deepcopy(dict(base))
+    for key, value in layer.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
 
 
 def to_dict(cfg) -> dict:
@@ -64,8 +113,9 @@ def to_dict(cfg) -> dict:
     return plain(cfg)
 
 
-def load_yaml(cls: type[T], path: str, overrides: Sequence[str] = ()) -> T:
-    """Load ``cls`` from a YAML file, then apply ``key.sub=value`` overrides (values parsed as YAML)."""
+def read_yaml(path: str) -> dict:
+    """The top-level mapping of a YAML file ({} for an empty file); a missing, unreadable or malformed file
+    is a :class:`ConfigError` naming it."""
     try:
         with open(path) as f:
             data = yaml.safe_load(f)
@@ -78,11 +128,16 @@ def load_yaml(cls: type[T], path: str, overrides: Sequence[str] = ()) -> T:
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from exc
     if data is None:
-        data = {}
+        return {}
     if not isinstance(data, Mapping):
         raise ConfigError(f"{path}: expected a mapping of sections (model, loss, trainer, ...) at the top level, "
                           f"got a {type(data).__name__}")
-    return from_dict(cls, apply_overrides(data, overrides))
+    return dict(data)
+
+
+def load_yaml(cls: type[T], path: str, overrides: Sequence[str] = ()) -> T:
+    """Load ``cls`` from a YAML file, then apply ``key.sub=value`` overrides (values parsed as YAML)."""
+    return from_dict(cls, apply_overrides(read_yaml(path), overrides))
 
 
 def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict:
@@ -102,6 +157,43 @@ def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict:
     return out
 
 
+@functools.cache
+def _fields(cls: type) -> tuple[dict[str, Any], frozenset[str]]:
+    """(type hints, names of the init fields) of dataclass ``cls``."""
+    return typing.get_type_hints(cls), frozenset(f.name for f in dataclasses.fields(cls) if f.init)
+
+
+def _over_default(cls: type, name: str, value):
+    """A mapping given for a nested config field, on top of that field's default: a partial section changes only
+    the keys it states, also where the parent's default differs from the nested class's own defaults (e.g.
+    ``CompletionConfig.attention``, whose default concatenates while the attention class's default adds)."""
+    if not isinstance(value, Mapping):
+        return value
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+    if not dataclasses.is_dataclass(default) or isinstance(default, type):
+        return value
+    return merge(to_dict(default), value)
+
+
+def _check_keys(cls: type, data, path: str) -> tuple[dict[str, Any], frozenset[str]]:
+    if not isinstance(data, Mapping):
+        raise ConfigTypeError(f"{path or cls.__name__}: expected a mapping, got {type(data).__name__}")
+    hints, names = _fields(cls)
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{_join(path, unknown[0])}: unknown key (known: {', '.join(sorted(names))})")
+    return hints, names
+
+
+def _section(tp) -> type | None:
+    """The dataclass of a field typed ``Config`` or ``Config | None``, else None."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        inner = [a for a in typing.get_args(tp) if a is not type(None)]
+        tp = inner[0] if len(inner) == 1 else None
+    return tp if dataclasses.is_dataclass(tp) else None
+
+
 def _join(path: str, key: str) -> str:
     return f"{path}.{key}" if path else key
 
@@ -117,14 +209,17 @@ def _convert(tp, value, path: str):
             try:
                 return _convert(arg, value, path)
             except ConfigError as exc:
-                errors.append(str(exc))
-        raise ConfigError(errors[0] if len(errors) == 1 else f"{path}: no type of {tp} accepts {value!r}")
+                errors.append(exc)
+        if len(errors) == 1:
+            raise errors[0]
+        error = ConfigTypeError if all(isinstance(e, ConfigTypeError) for e in errors) else ConfigError
+        raise error(f"{path}: no type of {tp} accepts {value!r}")
     if origin is typing.Literal:
         if value not in args:
             raise ConfigError(f"{path}: expected one of {list(args)}, got {value!r}")
         return value
     if dataclasses.is_dataclass(tp):
-        return from_dict(tp, value, path=path)
+        return value if isinstance(value, tp) else from_dict(tp, value, path=path)
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         try:
             return tp(value)
@@ -132,7 +227,7 @@ def _convert(tp, value, path: str):
             raise ConfigError(f"{path}: expected one of {[e.value for e in tp]}, got {value!r}") from None
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{path}: expected a list, got {type(value).__name__}")
+            raise ConfigTypeError(f"{path}: expected a list, got {type(value).__name__}")
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(value) != len(args):
                 raise ConfigError(f"{path}: expected {len(args)} items, got {len(value)}")
@@ -144,14 +239,16 @@ def _convert(tp, value, path: str):
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{path}: expected float, got {type(value).__name__}")
+            raise ConfigTypeError(f"{path}: expected float, got {type(value).__name__}")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{path}: expected int, got {type(value).__name__}")
+            raise ConfigTypeError(f"{path}: expected int, got {type(value).__name__}")
         return value
+    if tp is str and isinstance(value, os.PathLike):  # a pathlib.Path given in Python is stored as its string
+        return os.fspath(value)
     if tp in (str, bool):
         if not isinstance(value, tp):
-            raise ConfigError(f"{path}: expected {tp.__name__}, got {type(value).__name__}")
+            raise ConfigTypeError(f"{path}: expected {tp.__name__}, got {type(value).__name__}")
         return value
     return value
