@@ -11,32 +11,38 @@ bf16 needs no loss scaling (its exponent range is float32's); it runs on CPU too
 from __future__ import annotations
 
 import contextlib
+from enum import Enum
 
 import torch
 
-PRECISIONS = ("fp32", "bf16")
+
+class Precision(str, Enum):
+    """Numeric precision of the network parts (module docstring)."""
+
+    FP32 = "fp32"  # strict float32, TF32 off: the reference
+    BF16 = "bf16"  # bfloat16 autocast of the networks, TF32 matmuls, no loss scaling
 
 
-def check_precision(precision: str, *, name: str = "precision") -> str:
-    if precision not in PRECISIONS:
-        raise ValueError(f"{name}: expected one of {PRECISIONS}, got {precision!r}")
-    return precision
+def check_precision(precision: Precision | str, *, name: str = "precision") -> Precision:
+    """``precision`` as a :class:`Precision` (a command-line string is accepted); other values are a ValueError."""
+    try:
+        return Precision(precision)
+    except ValueError:
+        raise ValueError(f"{name}: expected one of {[p.value for p in Precision]}, got {precision!r}") from None
 
 
-def configure(precision: str) -> None:
+def configure(precision: Precision | str) -> None:
     """Process-wide matmul settings for ``precision``: TF32 on with bf16, off with fp32."""
-    check_precision(precision)
-    tf32 = precision == "bf16"
+    tf32 = check_precision(precision) is Precision.BF16
     torch.backends.cuda.matmul.allow_tf32 = tf32
     torch.backends.cudnn.allow_tf32 = tf32
 
 
-def autocast(device: torch.device | str, precision: str):
+def autocast(device: torch.device | str, precision: Precision | str):
     """The autocast context of ``precision`` on ``device`` (a no-op context for fp32)."""
-    check_precision(precision)
-    if precision == "fp32":
+    if check_precision(precision) is Precision.FP32:
         return contextlib.nullcontext()
     return torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16)
 
 
-__all__ = ["PRECISIONS", "autocast", "check_precision", "configure"]
+__all__ = ["Precision", "autocast", "check_precision", "configure"]

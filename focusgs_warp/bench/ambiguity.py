@@ -12,6 +12,7 @@ import math
 
 import torch
 
+from focusgs_warp import paper
 from focusgs_warp.bench.timing import time_median_ms
 from focusgs_warp.ops.ambiguity import ambiguity_mask
 from focusgs_warp.ops.lifting import lift_segments
@@ -22,10 +23,10 @@ from focusgs_warp.report import device_name, environment, print_table, write_jso
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Benchmark flags (cheap: no heavy imports)."""
     parser.add_argument("--device", default="cuda", help="cpu or cuda (default cuda; falls back with an error)")
-    parser.add_argument("--views", type=int, default=6)
-    parser.add_argument("--height", type=int, default=224)
-    parser.add_argument("--width", type=int, default=400)
-    parser.add_argument("--queries", type=int, default=60_000)
+    parser.add_argument("--views", type=int, default=paper.NUM_VIEWS)
+    parser.add_argument("--height", type=int, default=paper.RESOLUTION[0])
+    parser.add_argument("--width", type=int, default=paper.RESOLUTION[1])
+    parser.add_argument("--queries", type=int, default=paper.N_QUERIES)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
@@ -93,7 +94,7 @@ def main(args: argparse.Namespace) -> int:
         timing = time_median_ms(fn, device=device, warmup=args.warmup, repeats=args.repeats)
         rows.append({"stage": stage, "device": name, "shape": shape, "queries": args.queries,
                      "mask_density": float(mask.float().mean()), "segments": segments.count, **timing})
-    full = (args.views, args.height, args.width, args.queries) == (6, 224, 400, 60_000)
+    full = (args.views, args.height, args.width, args.queries) == (paper.NUM_VIEWS, *paper.RESOLUTION, paper.N_QUERIES)
     print(f"ambiguity bench on {name}: {shape}, N_q={args.queries}"
           + ("" if full else " (scaled-down sizes)") + f", median of {args.repeats} runs")
     print_table(rows, ["stage", "device", "shape", "queries", "mask_density", "segments", "median_ms",

@@ -212,7 +212,7 @@ def _parse(args):
     scale = args.scale or ("paper" if on_gpu else "cpu")
     height, width = args.resolution or {"paper": (224, 400), "gpu": (112, 200), "cpu": (112, 200),
                                         "tiny": (56, 100)}[scale]
-    precisions = [check_precision(p.strip(), name="--precision")
+    precisions = [check_precision(p.strip(), name="--precision").value
                   for p in (args.precision or ("fp32,bf16" if on_gpu else "fp32")).split(",") if p.strip()]
     repeats = args.repeats or (10 if on_gpu else 2)
     return device, scale, height, width, precisions, repeats

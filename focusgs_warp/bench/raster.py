@@ -18,15 +18,16 @@ import time
 
 import torch
 
-from focusgs_warp import cli_types
+from focusgs_warp import cli_types, paper
 from focusgs_warp.bench.timing import synchronize, time_median_ms
 from focusgs_warp.geometry import look_at_viewmat
 from focusgs_warp.ops import rasterize
 from focusgs_warp.report import device_name, environment, print_table, write_json
 
+_H, _W = paper.RESOLUTION
 CASES = {
-    "a": dict(n=597_600, views=18, width=400, height=224),
-    "b": dict(n=2_307_072, views=18, width=400, height=224),
+    "a": dict(n=paper.NUM_VIEWS * _H * _W + paper.N_QUERIES, views=18, width=_W, height=_H),  # 597,600
+    "b": dict(n=2_307_072, views=18, width=_W, height=_H),
     "c": dict(n=1_000_000, views=1, width=1920, height=1080),
 }
 

@@ -16,6 +16,7 @@ import math
 
 import torch
 
+from focusgs_warp import paper
 from focusgs_warp.bench.timing import time_median_ms
 from focusgs_warp.ops.sparse_conv import build_voxel_geometry, sparse_conv3d, voxel_pool
 from focusgs_warp.reference.sparse_conv import sparse_conv3d_dense
@@ -24,7 +25,7 @@ from focusgs_warp.report import device_name, environment, print_table, write_jso
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cuda", choices=["cpu", "cuda"], help="torch/Warp device")
-    parser.add_argument("--queries", type=int, default=None, help="queries (default 60000 CUDA, 6000 CPU)")
+    parser.add_argument("--queries", type=int, default=None, help=f"queries (default {paper.N_QUERIES} CUDA, 6000 CPU)")
     parser.add_argument("--channels", type=int, default=None, help="C_in = C_out (default 128 CUDA, 32 CPU)")
     parser.add_argument("--kernel-sizes", type=int, nargs="+", default=[3, 5])
     parser.add_argument("--algos", nargs="+", default=["auto"], choices=["auto", "simt", "tile"],
@@ -103,7 +104,7 @@ def main(args) -> int:
         return 1
     cpu = args.device == "cpu"
     dev = torch.device("cuda:0" if not cpu else "cpu")
-    q = args.queries or (6000 if cpu else 60000)
+    q = args.queries or (6000 if cpu else paper.N_QUERIES)
     c = args.channels or (32 if cpu else 128)
     dq = args.dense_queries or (3000 if cpu else 20000)
     args.dense_cells = args.dense_cells or (64 ** 3 if cpu else 192 ** 3)
@@ -111,8 +112,9 @@ def main(args) -> int:
     torch.backends.cudnn.allow_tf32 = False
     torch.backends.cuda.matmul.allow_tf32 = False
     note = ""
-    if cpu and (q < 60000 or c < 128):
-        note = f"CPU: scaled down to Q={q}, C={c} (Warp CPU kernels run on one thread); the issue's size is Q=60000, C=128"
+    if cpu and (q < paper.N_QUERIES or c < 128):
+        note = (f"CPU: scaled down to Q={q}, C={c} (Warp CPU kernels run on one thread); the issue's size is "
+                f"Q={paper.N_QUERIES}, C=128")
         print(note)
     torch.manual_seed(args.seed)
     rows = []

@@ -16,13 +16,14 @@ import zipfile
 import numpy as np
 import torch
 
+from focusgs_warp import paper
 from focusgs_warp.data.build import FORMAT_VERSION, SPLITS
 from focusgs_warp.data.pseudo_depth import relative_depth_from_disparity
 from focusgs_warp.data.sample import Sample, Views
 from focusgs_warp.errors import DataError
 
 NUM_TARGETS = 18
-NUM_INPUTS = 6
+NUM_INPUTS = paper.NUM_VIEWS
 
 
 def _read_json(path: str) -> dict:

@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from focusgs_warp.checks import check_positive_int
+from focusgs_warp.config import check_fields
 from focusgs_warp.data import pseudo_depth_torch as pdt
 from focusgs_warp.data import rig as rigmod
 from focusgs_warp.data.build import FRAME_GAP_M, PATH_MARGIN_M, _placements, view_names
@@ -78,6 +79,7 @@ class OnlineConfig:
     """Round like the disk format (8-bit RGB, float16 depths)."""
 
     def __post_init__(self) -> None:
+        check_fields(self)
         for name in ("train_scenes", "test_scenes", "train_length", "test_bins_per_scene", "spp"):
             check_positive_int(name, getattr(self, name))
         check_positive_int("seed", self.seed, minimum=0)

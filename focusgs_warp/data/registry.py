@@ -2,7 +2,7 @@
 
 Every kind opens the same way, ``open_dataset(cfg, split)``, and every dataset class takes
 ``(root_or_scenes, split, *, options)``; items are :class:`focusgs_warp.data.sample.Sample`.
-To add a kind: write its Dataset in ``data/<kind>.py``, add the name to :data:`DataKind` and one
+To add a kind: write its Dataset in ``data/<kind>.py``, add a member to :class:`DataKind` and one
 ``@register("<kind>")`` opener below (tests/data/test_registry.py checks that the two agree).
 """
 
@@ -11,18 +11,24 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal, get_args
+from enum import Enum
 
 from torch.utils.data import Dataset
 
-from focusgs_warp.config import ConfigError
+from focusgs_warp.config import ConfigError, check_fields
 from focusgs_warp.data.dataset import BenchmarkDataset
 from focusgs_warp.data.omniscene import OmniSceneBins
 from focusgs_warp.data.online import OnlineConfig, open_online
 from focusgs_warp.data.re10k import Re10kDataset
 
-DataKind = Literal["synthetic", "omniscene", "re10k", "online"]
-"""The dataset kinds (``data.kind``), one opener each in :data:`DATASETS`."""
+
+class DataKind(str, Enum):
+    """The dataset kinds (``data.kind``), one opener each in :data:`DATASETS`."""
+
+    SYNTHETIC = "synthetic"  # a `focusgs data build` folder
+    OMNISCENE = "omniscene"  # Omni-Scene bins
+    RE10K = "re10k"  # RealEstate10K with an evaluation index
+    ONLINE = "online"  # streets rendered on the training device (data.online)
 
 
 @dataclass(frozen=True)
@@ -32,7 +38,7 @@ class DataConfig:
     root: str = "data/synthetic"
     """Dataset root (``focusgs data build --out ROOT``, an Omni-Scene / RealEstate10K root, or for the online
     kind the folder of its USD streets, generated there when missing)."""
-    kind: DataKind = "synthetic"
+    kind: DataKind = DataKind.SYNTHETIC
     """Which loader reads ``root``; "online" renders bins on the training device (``data.online``)."""
     train_split: str = "train"
     """Split used by ``focusgs train``."""
@@ -44,9 +50,12 @@ class DataConfig:
     online: OnlineConfig = field(default_factory=OnlineConfig)
     """Settings of the online kind (``focusgs_warp.data.online``)."""
 
+    def __post_init__(self) -> None:
+        check_fields(self)
+
 
 Opener = Callable[[DataConfig, str], Dataset]
-DATASETS: dict[str, Opener] = {}
+DATASETS: dict[DataKind, Opener] = {}
 """``data.kind`` -> opener ``(cfg, split) -> Dataset``."""
 
 RE10K_EVALUATION_INDEX = "evaluation_index.json"
@@ -56,9 +65,10 @@ RE10K_EVALUATION_INDEX = "evaluation_index.json"
 def register(kind: str) -> Callable[[Opener], Opener]:
     """Decorator: ``@register("kind")`` makes ``open_dataset`` open ``data.kind: kind`` with the function."""
     def add(opener: Opener) -> Opener:
-        if kind not in get_args(DataKind):
-            raise ValueError(f"kind: {kind!r} is not in DataKind {get_args(DataKind)}")
-        DATASETS[kind] = opener
+        try:
+            DATASETS[DataKind(kind)] = opener
+        except ValueError:
+            raise ValueError(f"kind: {kind!r} is not a DataKind {[k.value for k in DataKind]}") from None
         return opener
 
     return add

@@ -18,7 +18,8 @@ import torch.nn as nn
 import torchvision
 from torchvision.ops import FeaturePyramidNetwork, FrozenBatchNorm2d
 
-from focusgs_warp.checks import check_tensor
+from focusgs_warp.checks import check_positive_int, check_tensor
+from focusgs_warp.config import check_fields
 
 class TinyTrunk(nn.Module):
     """A ResNet-shaped 4-stage CNN (16/32/64/128 channels, strides 4-32, ~0.3 M parameters) for the
@@ -72,17 +73,17 @@ class BackboneConfig:
     """Configuration of :class:`Backbone` (validated on construction)."""
 
     name: str = "resnet50"
-    """Trunk: one of "resnet18", "resnet34", "resnet50", "resnet101" (torchvision definitions)."""
+    """Trunk: a key of :data:`RESNETS`, "tiny" (:class:`TinyTrunk`) or "resnet18/34/50/101" (torchvision)."""
     fpn_channels: int = 128
     """Channels of every FPN output level (Omni-Scene: 128)."""
     weights_path: str | None = None
     """Local ResNet checkpoint (e.g. DINO ResNet-50) loaded at construction; None trains from scratch."""
     frozen_bn: bool = True
     """Use FrozenBatchNorm2d (fixed statistics and affine, like mmdet ``requires_grad=False, norm_eval``).
-    Meant for pretrained weights: from scratch, frozen default BN is the identity, so the light preset
-    uses trainable BatchNorm instead."""
+    Meant for pretrained weights: from scratch, frozen default BN is the identity, so the smaller scales
+    use trainable BatchNorm instead."""
     allow_random_init: bool = True
-    """Whether a trunk without ``weights_path`` may start from random weights. The paper preset sets False:
+    """Whether a trunk without ``weights_path`` may start from random weights. The paper scale sets False:
     FocusGS/Omni-Scene use DINO ResNet-50 weights, and training the paper setting from scratch would be a
     different model, so a missing file is then an error instead of a silent change."""
     strict_weights: bool = True
@@ -91,15 +92,10 @@ class BackboneConfig:
     """Apply ImageNet mean/std normalisation inside ``forward`` (inputs are RGB in [0, 1])."""
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if self.name not in RESNETS:
             raise ValueError(f"name: expected one of {sorted(RESNETS)}, got {self.name!r}")
-        if isinstance(self.fpn_channels, bool) or not isinstance(self.fpn_channels, int) or self.fpn_channels < 1:
-            raise ValueError(f"fpn_channels: expected a positive int, got {self.fpn_channels!r}")
-        if self.weights_path is not None and not isinstance(self.weights_path, (str, os.PathLike)):
-            raise TypeError(f"weights_path: expected a path string or None, got {type(self.weights_path).__name__}")
-        for name in ("frozen_bn", "allow_random_init", "strict_weights", "normalize_input"):
-            if not isinstance(getattr(self, name), bool):
-                raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
+        check_positive_int("fpn_channels", self.fpn_channels)
 
     @staticmethod
     def paper(weights_path: str | None = None) -> "BackboneConfig":

@@ -27,7 +27,9 @@ from enum import Enum
 import torch
 from torch import nn
 
+from focusgs_warp import paper
 from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
+from focusgs_warp.config import check_fields
 from focusgs_warp.model.deformable_attention import (MultiViewDeformableAttention, MultiViewDeformableAttentionConfig,
                                                      ResidualMode)
 from focusgs_warp.model.gaussians import Gaussians
@@ -48,19 +50,11 @@ class QueryEmbedding(str, Enum):
     TABLE = "table"  # a learnable row per query index [n_queries, C] (GaussianFormer instance features)
 
 
-def _enum(cls, name: str, value):
-    try:
-        return cls(value)
-    except ValueError:
-        allowed = ", ".join(repr(m.value) for m in cls)
-        raise ValueError(f"{name}: expected one of {allowed}, got {value!r}") from None
-
-
 @dataclass(frozen=True)
 class CompletionConfig:
     """Options of :class:`TargetedCompletion` (the paper leaves most open; choices documented here)."""
 
-    n_queries: int = 60000
+    n_queries: int = paper.N_QUERIES
     """N_q: query budget (the sampler draws this many; the ``table`` embedding has this many rows)."""
     n_blocks: int = 4
     """N: number of completion blocks (paper: 4; 1 / 4 / 6 ablated)."""
@@ -102,31 +96,20 @@ class CompletionConfig:
     """Head bias so the first predicted opacities start near this value."""
 
     def __post_init__(self) -> None:
+        check_fields(self)
         for name in ("n_queries", "n_blocks", "embed_dims", "sparse_layers", "pos_frequencies", "ffn_ratio"):
             check_positive_int(name, getattr(self, name))
         check_finite_float("voxel_size", self.voxel_size, minimum=0.0, strict=True)
         k = check_positive_int("sparse_kernel", self.sparse_kernel)
         if k % 2 == 0:
             raise ValueError(f"sparse_kernel: expected an odd kernel size, got {k}")
-        object.__setattr__(self, "query_embedding", _enum(QueryEmbedding, "query_embedding", self.query_embedding))
-        object.__setattr__(self, "mean_update", _enum(MeanUpdate, "mean_update", self.mean_update))
         check_finite_float("pos_scale", self.pos_scale, minimum=0.0, strict=True)
-        att = self.attention
-        if isinstance(att, dict):
-            try:
-                att = MultiViewDeformableAttentionConfig(**att)
-            except TypeError as e:
-                raise TypeError(f"attention: {e}") from None
-            object.__setattr__(self, "attention", att)
-        if not isinstance(att, MultiViewDeformableAttentionConfig):
-            raise TypeError(f"attention: expected MultiViewDeformableAttentionConfig, got {type(att).__name__}")
-        if att.embed_dims != self.embed_dims:
-            raise ValueError(f"attention.embed_dims: must equal embed_dims={self.embed_dims}, got {att.embed_dims}")
+        if self.attention.embed_dims != self.embed_dims:
+            raise ValueError(f"attention.embed_dims: must equal embed_dims={self.embed_dims}, "
+                             f"got {self.attention.embed_dims}")
         p = check_finite_float("dropout", self.dropout, minimum=0.0)
         if p >= 1:
             raise ValueError(f"dropout: expected a probability in [0, 1), got {p}")
-        if len(self.unit_xyz) != 3:
-            raise ValueError(f"unit_xyz: expected 3 bounds in metres, got {self.unit_xyz!r}")
         for i, u in enumerate(self.unit_xyz):
             check_finite_float(f"unit_xyz[{i}]", u, minimum=0.0, strict=True)
         lo, hi = self.scale_range

@@ -27,7 +27,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from focusgs_warp import paper
 from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
+from focusgs_warp.config import check_fields
 from focusgs_warp.geometry import project_points
 
 CAMERA_DESCRIPTOR_DIMS = 16  # [R | t] rows (12) + fx/W, fy/H, cx/W, cy/H (4)
@@ -58,7 +60,7 @@ class MultiViewDeformableAttentionConfig:
     """Learned offset = (sigmoid(Linear(feature)) - 0.5) * learnable_scale * scale, per local axis."""
     use_camera_embed: bool = True
     """Condition the weights on a per-camera embedding of (R, t, normalised intrinsics)."""
-    num_cams: int = 6
+    num_cams: int = paper.NUM_VIEWS
     """V expected by forward; only used (and checked) when ``use_camera_embed`` is False."""
     residual: ResidualMode = ResidualMode.ADD
     """"add" (output [Q, C]) or "cat" (output [Q, 2C])."""
@@ -72,6 +74,7 @@ class MultiViewDeformableAttentionConfig:
     """Key points with camera z <= depth_eps [m] are behind the camera and masked."""
 
     def __post_init__(self) -> None:
+        check_fields(self)
         check_positive_int("embed_dims", self.embed_dims)
         check_positive_int("num_groups", self.num_groups)
         if self.embed_dims % self.num_groups:
@@ -81,10 +84,6 @@ class MultiViewDeformableAttentionConfig:
         check_finite_float("fix_scale", self.fix_scale, minimum=0.0)
         check_finite_float("learnable_scale", self.learnable_scale, minimum=0.0)
         check_positive_int("num_cams", self.num_cams)
-        try:
-            object.__setattr__(self, "residual", ResidualMode(self.residual))
-        except ValueError:
-            raise ValueError(f"residual: expected 'add' or 'cat', got {self.residual!r}") from None
         for name in ("attn_drop", "proj_drop"):
             p = check_finite_float(name, getattr(self, name), minimum=0.0)
             if p >= 1.0:

@@ -4,8 +4,8 @@
 [ambiguity localization on the predicted depth -> ray-segment lifting -> N_q queries -> targeted
 structure completion (G_comp)] and/or [an Omni-Scene-like triplane volume branch (G_vol)].
 
-Rows of the paper are config switches, not forks (presets in :mod:`focusgs_warp.model.presets`; the query
-sources in :mod:`focusgs_warp.model.query_sources`):
+Rows of the paper are config switches, not forks (each row's switches in ``configs/row/<row>.yaml``,
+composed by :mod:`focusgs_warp.presets`; the query sources in :mod:`focusgs_warp.model.query_sources`):
 (a) pixel baseline: ``pixel.use_depth_init=False``, ``completion=None``; (b) + depth init;
 (c) + random structure completion: ``query_source="random_volume"``; (d) FocusGS: ``"manifold"``;
 mask variants ``random_mask`` / ``rgb_edge`` / ``oracle`` / ``learned`` (a small head on the pixel
@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from focusgs_warp.config import check_fields
 from focusgs_warp.data.sample import Sample
 from focusgs_warp.model.backbone import Backbone, BackboneConfig
 from focusgs_warp.model.completion import CompletionConfig, TargetedCompletion
@@ -49,8 +50,7 @@ class FocusGSConfig:
     """Omni-Scene-like dense volume branch; None disables it."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.query_source, QuerySource):
-            object.__setattr__(self, "query_source", QuerySource(self.query_source))
+        check_fields(self)
         if self.pixel.in_channels != self.backbone.fpn_channels:
             raise ValueError(f"pixel.in_channels: expected backbone.fpn_channels={self.backbone.fpn_channels}, "
                              f"got {self.pixel.in_channels}")

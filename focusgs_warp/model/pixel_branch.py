@@ -25,19 +25,27 @@ Depth d (the per-pixel depth handed to ambiguity localization):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import Enum
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
+from focusgs_warp import paper
 from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
+from focusgs_warp.config import check_fields
 from focusgs_warp.geometry import pixel_rays, plucker_rays
 from focusgs_warp.model.depth_fill import fill_depth_holes
 from focusgs_warp.model.gaussians import Gaussians
 
-ATTN_SCOPES = ("joint", "view")
-"""Attention scopes of a U-Net level (``PixelBranchConfig.attn_scopes``)."""
+
+class AttnScope(str, Enum):
+    """Which keys a U-Net level's attention queries see (``PixelBranchConfig.attn_scopes``)."""
+
+    JOINT = "joint"  # the tokens of all V views, one sequence
+    VIEW = "view"  # its own view's tokens only (Omni-Scene as released; V times less work)
+
 
 HEAD_CHANNELS = {"offset": 3, "opacity": 1, "scale": 3, "rotation": 4, "rgb": 3}
 """Per-pixel head outputs in channel order (a depth channel follows when depth is predicted)."""
@@ -51,7 +59,7 @@ class PixelBranchConfig:
     """Channels of the stride-4 backbone level (the FPN width)."""
     channels: int = 128
     """Width C after the upsampling conv; also the camera and ray embedding width."""
-    num_views: int = 6
+    num_views: int = paper.NUM_VIEWS
     """Rows of the per-camera embedding table (camera ids must be < num_views)."""
     use_depth_init: bool = True
     """Concatenate pseudo-depth/confidence and place Gaussians at the pseudo-depth (row (b)); False is
@@ -77,7 +85,7 @@ class PixelBranchConfig:
     attn_sr_ratios: tuple[int, ...] = (8, 8, 4, 2)
     """Per level: PVT key/value spatial-reduction ratio of the cross-view attention (1 = none, 0 = no
     attention at that level). The mid block uses the last level's ratio. Omni-Scene: (8, 8, 4, 2)."""
-    attn_scopes: tuple[str, ...] | None = None
+    attn_scopes: tuple[AttnScope, ...] | None = None
     """Per level: which keys a query attends to, "joint" (the tokens of all V views, one sequence) or "view"
     (its own view's tokens only: Omni-Scene as released, whose processor splits the concatenated sequence
     back per view; V times less work). None = "joint" at every level. The mid block uses the last level's."""
@@ -92,28 +100,14 @@ class PixelBranchConfig:
     """Recompute U-Net levels in backward (saves memory at 224 x 400 on GPU; training mode only)."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.attn_scopes, list):
-            object.__setattr__(self, "attn_scopes", tuple(self.attn_scopes))
-        if self.attn_scopes is not None:
-            if not isinstance(self.attn_scopes, tuple) or len(self.attn_scopes) != len(self.unet_channels):
-                raise ValueError(f"attn_scopes: expected None or {len(self.unet_channels)} entries (one per "
-                                 f"unet_channels level), got {self.attn_scopes!r}")
-            bad = [x for x in self.attn_scopes if x not in ATTN_SCOPES]
-            if bad:
-                raise ValueError(f"attn_scopes: expected entries in {ATTN_SCOPES}, got {bad[0]!r}")
-        for name in ("unet_channels", "attn_sr_ratios"):
-            value = getattr(self, name)
-            if isinstance(value, list):
-                object.__setattr__(self, name, tuple(value))
-            elif not isinstance(value, tuple):
-                raise TypeError(f"{name}: expected a tuple of ints, got {type(value).__name__}")
+        check_fields(self)
+        if self.attn_scopes is not None and len(self.attn_scopes) != len(self.unet_channels):
+            raise ValueError(f"attn_scopes: expected None or {len(self.unet_channels)} entries (one per "
+                             f"unet_channels level), got {len(self.attn_scopes)}")
         for name in ("in_channels", "channels", "num_views", "num_heads", "norm_groups"):
             check_positive_int(name, getattr(self, name))
         for name in ("depth_residual_max", "depth_input_scale", "depth_near", "depth_scale", "scale_base"):
             check_finite_float(name, getattr(self, name), minimum=0.0, strict=True)
-        for name in ("use_depth_init", "depth_residual", "fill_depth_holes", "rgb_skip", "grad_checkpointing"):
-            if not isinstance(getattr(self, name), bool):
-                raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
         if not self.unet_channels:
             raise ValueError("unet_channels: expected at least one level")
         for w in self.unet_channels:
@@ -126,16 +120,16 @@ class PixelBranchConfig:
                 f"got {len(self.attn_sr_ratios)}"
             )
         for w, sr in zip(self.unet_channels, self.attn_sr_ratios):
-            if isinstance(sr, bool) or not isinstance(sr, int) or sr < 0:
+            if sr < 0:
                 raise ValueError(f"attn_sr_ratios: expected ints >= 0, got {sr!r}")
             if sr and w % self.num_heads:
                 raise ValueError(f"num_heads: {self.num_heads} does not divide attended width {w}")
         if self.depth_residual and not self.use_depth_init:
             raise ValueError("depth_residual: needs use_depth_init=True (the residual corrects the pseudo-depth)")
 
-    def scope(self, level: int) -> str:
+    def scope(self, level: int) -> AttnScope:
         """The attention scope of U-Net level ``level`` (-1 = the mid block, which uses the last level's)."""
-        return "joint" if self.attn_scopes is None else self.attn_scopes[level]
+        return AttnScope.JOINT if self.attn_scopes is None else self.attn_scopes[level]
 
     @property
     def predicts_depth(self) -> bool:
@@ -184,10 +178,12 @@ class CrossViewAttention(nn.Module):
     against its own keys, V x (h w) x (h w / sr^2). Pre-norm: x + Attn(LN x), then x + FFN(LN x) (4x GELU MLP).
     """
 
-    def __init__(self, channels: int, heads: int, sr: int, scope: str = "joint") -> None:
+    def __init__(self, channels: int, heads: int, sr: int, scope: AttnScope = AttnScope.JOINT) -> None:
         super().__init__()
-        if scope not in ATTN_SCOPES:
-            raise ValueError(f"scope: expected one of {ATTN_SCOPES}, got {scope!r}")
+        try:
+            scope = AttnScope(scope)
+        except ValueError:
+            raise ValueError(f"scope: expected one of {[s.value for s in AttnScope]}, got {scope!r}") from None
         self.heads, self.sr, self.scope = heads, sr, scope
         self.norm1 = nn.LayerNorm(channels)
         self.q = nn.Linear(channels, channels)
@@ -207,7 +203,7 @@ class CrossViewAttention(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         v, c, h, w = x.shape
-        seqs = 1 if self.scope == "joint" else v  # joint: one sequence of the V views concatenated
+        seqs = 1 if self.scope is AttnScope.JOINT else v  # joint: one sequence of the V views concatenated
         t = x.permute(0, 2, 3, 1).reshape(seqs, -1, c)
         y = self.norm1(t)
         kv_src = self._reduce(y, v, h, w) if self.sr > 1 else y
@@ -219,7 +215,7 @@ class CrossViewAttention(nn.Module):
         return t.reshape(v, h, w, c).permute(0, 3, 1, 2)
 
 
-def _level(c_in: int, c_out: int, sr: int, heads: int, groups: int, scope: str) -> nn.Sequential:
+def _level(c_in: int, c_out: int, sr: int, heads: int, groups: int, scope: AttnScope) -> nn.Sequential:
     block = [ResBlock(c_in, c_out, groups)]
     if sr > 0:
         block.append(CrossViewAttention(c_out, heads, sr, scope))

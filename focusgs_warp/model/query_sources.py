@@ -15,7 +15,8 @@ so no query lands beyond the far clip and the sky does not take the budget. The 
 ``ambiguity.threshold(W)`` (tau_g scaled with the pixel footprint).
 
 To add a source: a member of :class:`QuerySource`, a ``_<name>_mask(inputs) -> [V, H, W] bool`` below and
-its entry in :data:`MASKS` (a row using it goes into ``presets.ROW_SOURCES``).
+its entry in :data:`MASKS` (a table row using it: ``model.query_source: <name>`` in its
+``configs/row/<row>.yaml``).
 """
 
 from __future__ import annotations
@@ -24,19 +25,20 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
-from typing import Literal
 
 import cv2
 import numpy as np
 import torch
 from torch import nn
 
-from focusgs_warp.checks import check_finite_float, check_tensor
+from focusgs_warp import paper
+from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
+from focusgs_warp.config import check_fields
 from focusgs_warp.data.sample import Sample
 from focusgs_warp.model.decoder import render
 from focusgs_warp.ops.ambiguity import ambiguity_mask, check_depth_range, check_kernel_size, dilate_mask
 from focusgs_warp.ops.lifting import lift_segments
-from focusgs_warp.ops.sampling import WEIGHTINGS, sample_queries
+from focusgs_warp.ops.sampling import sample_queries
 
 
 class QuerySource(str, Enum):
@@ -50,13 +52,21 @@ class QuerySource(str, Enum):
     LEARNED = "learned"  # a small head on the pixel features predicts the mask (trained towards the oracle mask)
 
 
+class QueryWeighting(str, Enum):
+    """How queries are spread over the lifted segments (the ``weighting`` of ``ops.sampling.sample_queries``,
+    whose ``WEIGHTINGS`` a test keeps equal to these values)."""
+
+    PIXEL = "pixel"  # the same expected number per masked pixel (the budget follows the 2D manifold)
+    LENGTH = "length"  # uniform over the union of segments (the paper's U(O_3d))
+
+
 @dataclass(frozen=True)
 class AmbiguityConfig:
     """Ambiguity localization and query sampling (paper Sec. "Geometric Ambiguity Localization")."""
 
     tau_g: float = 3.0
     """Gradient threshold on the central-difference depth gradient [m per pixel step] (paper: 3, at 224x400)."""
-    tau_g_reference_width: int | None = 400
+    tau_g_reference_width: int | None = paper.RESOLUTION[1]
     """Image width at which ``tau_g`` holds; at width W the threshold is ``tau_g * reference / W``, so a slope
     (whose gradient per pixel step grows as pixels get coarser) stays below it at every resolution. None uses
     ``tau_g`` as it is at every width. (Jumps smaller than the scaled threshold are then missed at low
@@ -73,7 +83,7 @@ class AmbiguityConfig:
     """Lift the depth clipped to ``depth_range`` and leave out pixels at or beyond the clip (sky, holes), so
     no query lands past the far clip. False lifts the raw depth of every masked pixel (sky at 200 m gets 41 m
     segments)."""
-    query_weighting: Literal["pixel", "length"] = "pixel"
+    query_weighting: QueryWeighting = QueryWeighting.PIXEL
     """How queries are spread over the lifted segments: "pixel" = the same expected number per masked pixel
     (the budget follows the 2D manifold), "length" = uniform over the union of segments (the paper's
     U(O_3d); far pixels get ~d/10 times more). See focusgs_warp.ops.sampling."""
@@ -89,14 +99,12 @@ class AmbiguityConfig:
         return self.tau_g * self.tau_g_reference_width / width
 
     def __post_init__(self) -> None:
+        check_fields(self)
         check_kernel_size(self.kernel_size)
         check_depth_range(self.depth_range)
         check_finite_float("tau_g", self.tau_g, minimum=0.0)
-        if self.tau_g_reference_width is not None and (isinstance(self.tau_g_reference_width, bool) or not isinstance(
-                self.tau_g_reference_width, int) or self.tau_g_reference_width < 1):
-            raise ValueError(f"tau_g_reference_width: expected a positive int or None, got {self.tau_g_reference_width!r}")
-        if self.query_weighting not in WEIGHTINGS:
-            raise ValueError(f"query_weighting: expected one of {WEIGHTINGS}, got {self.query_weighting!r}")
+        if self.tau_g_reference_width is not None:
+            check_positive_int("tau_g_reference_width", self.tau_g_reference_width)
         check_finite_float("kappa_rel", self.kappa_rel, minimum=0.0)
         check_finite_float("kappa_abs", self.kappa_abs, minimum=0.0)
         check_finite_float("oracle_top_fraction", self.oracle_top_fraction, minimum=0.0, strict=True)
@@ -332,7 +340,8 @@ def sample_anchors(config, recon, sample: Sample, generator) -> Anchors:
         return lift_segments(depth, valid if bool(valid.any()) else torch.ones_like(valid), views.Ks.float(),
                              views.viewmats.float(), **kw)
 
-    samples = sample_queries(segments, n_q, generator=generator, fallback=everywhere, weighting=amb.query_weighting)
+    samples = sample_queries(segments, n_q, generator=generator, fallback=everywhere,
+                             weighting=amb.query_weighting.value)
     return Anchors(positions=samples.positions.to(means.dtype), mask=mask,
                    n_segments=0 if samples.used_fallback else segments.count, used_fallback=samples.used_fallback)
 

@@ -40,7 +40,9 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from focusgs_warp import paper
 from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
+from focusgs_warp.config import check_fields
 from focusgs_warp.model.deformable_attention import (
     MultiViewAggregation,
     MultiViewDeformableAttentionConfig,
@@ -93,7 +95,7 @@ class VolumeBranchConfig:
     """Image feature channels when they differ from channels (adds a 1x1 projection)."""
     use_camera_embed: bool = True
     """Condition the image cross-attention weights on a camera embedding."""
-    num_cams: int = 6
+    num_cams: int = paper.NUM_VIEWS
     """Views expected when use_camera_embed is False."""
     decoder_chunk: int = 1 << 16
     """Voxels decoded per chunk (rounded to whole rows of W x Z voxels)."""
@@ -101,15 +103,10 @@ class VolumeBranchConfig:
     """Recompute decoder chunks in backward instead of storing their activations."""
 
     def __post_init__(self) -> None:
+        check_fields(self)
         for name in ("grid", "pillar_points", "image_points", "pos_dims"):
-            value = getattr(self, name)
-            if not isinstance(value, (tuple, list)) or len(value) != 3:
-                raise ValueError(f"{name}: expected 3 ints, got {value!r}")
-            for i, v in enumerate(value):
+            for i, v in enumerate(getattr(self, name)):
                 check_positive_int(f"{name}[{i}]", v)
-        if len(self.pc_range) != 6:
-            raise ValueError(f"pc_range: expected 6 numbers (x_min, y_min, z_min, x_max, y_max, z_max), "
-                             f"got {self.pc_range!r}")
         for i in range(3):
             lo = check_finite_float(f"pc_range[{i}]", self.pc_range[i])
             if not check_finite_float(f"pc_range[{i + 3}]", self.pc_range[i + 3]) > lo:
@@ -137,8 +134,8 @@ class VolumeBranchConfig:
 
     @classmethod
     def for_tests(cls, **overrides) -> "VolumeBranchConfig":
-        """A CPU-test-sized config (8 x 8 x 4 grid over 8 x 8 x 3 m, 16 channels); not the "tiny" scale of
-        :mod:`focusgs_warp.model.presets`, whose volume is 48 x 48 x 16."""
+        """A CPU-test-sized config (8 x 8 x 4 grid over 8 x 8 x 3 m, 16 channels); not the ``omni_like`` row at
+        the "tiny" scale (``configs/row/omni_like.yaml``), whose volume is 48 x 48 x 16."""
         kw = dict(grid=(8, 8, 4), pc_range=(-4.0, -4.0, -1.0, 4.0, 4.0, 2.0), channels=16, n_layers=2, n_cross_layers=1,
                   num_heads=2, pillar_points=(2, 2, 2), image_points=(4, 4, 4), hybrid_anchors=2, hybrid_points=2,
                   ffn_dims=32, dropout=0.0, pos_dims=(6, 6, 4), pixel_feature_channels=8, decoder_chunk=64)

@@ -35,18 +35,36 @@ volume-branch weights (protocol 1.5); lambda_comp = 1.0 (the paper gives no valu
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
+from enum import Enum
 
 import torch
 import torch.nn as nn
 
 from focusgs_warp.checks import check_tensor
+from focusgs_warp.config import check_fields
 from focusgs_warp.eval.metrics import LpipsMetric
 
-MASKED_LPIPS_MODES = ("masked_image", "spatial")
-COMP_VIEWS = ("inputs", "targets")
-COMP_DEPTH_MODES = ("confidence", "robust")
+
+class MaskedLpips(str, Enum):
+    """How the masked LPIPS of L_comp is formed (module docstring)."""
+
+    MASKED_IMAGE = "masked_image"  # LPIPS(rgb * m, target * m), both images zeroed outside the mask
+    SPATIAL = "spatial"  # the per-pixel LPIPS map averaged over the masked pixels
+
+
+class CompViews(str, Enum):
+    """Views at which G_comp's own terms are taken (module docstring)."""
+
+    INPUTS = "inputs"  # the paper: O_d lives on the input views
+    TARGETS = "targets"  # the RGB terms at every target view, each with its own mask
+
+
+class CompDepth(str, Enum):
+    """The masked depth term of L_comp (module docstring)."""
+
+    ROBUST = "robust"  # c log(1 + |e| / c) over pixels with a valid pseudo depth
+    CONFIDENCE = "confidence"  # |e| weighted by the pseudo-depth confidence (Omni-Scene)
 
 
 @dataclass(frozen=True)
@@ -64,12 +82,12 @@ class LossConfig:
     learned_mask_weight: float = 0.1
     """Weight of the learned mask head's BCE towards the oracle error mask (rows whose query source has a
     head, ``mask_learned``; focusgs_warp.model.query_sources)."""
-    masked_lpips: str = "masked_image"
+    masked_lpips: MaskedLpips = MaskedLpips.MASKED_IMAGE
     """How the masked LPIPS is formed: "masked_image" or "spatial" (see the module docstring)."""
-    comp_views: str = "inputs"
+    comp_views: CompViews = CompViews.INPUTS
     """Views of G_comp's own terms: "inputs" (the paper) or "targets" (module docstring). At tiny scale (CPU, step
     200) "targets" trained to 17.76 dB PSNR vs 19.38 for "inputs" (docs/results/tables_tiny_after_fidelity.md)."""
-    comp_depth: str = "robust"
+    comp_depth: CompDepth = CompDepth.ROBUST
     """Masked depth term: "robust" (default) or "confidence" (weighted, Omni-Scene; module docstring). Measured on
     4 bins at 224x400 (docs/results/query_budget.md): inside the mask the pseudo depth's median relative error is
     0.080 vs 0.061 outside, only 1.3x worse, yet its confidence is 0.47 vs 0.72 and 17 % of mask pixels fall
@@ -82,23 +100,12 @@ class LossConfig:
     """Local VGG16 weights for LPIPS (else $FOCUSGS_VGG16_WEIGHTS or the torch hub cache)."""
 
     def __post_init__(self) -> None:
+        check_fields(self)
         for name in ("lambda_lpips", "lambda_comp", "lambda_comp_lpips", "lambda_comp_depth", "learned_mask_weight"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < float("inf"):
-                raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
-        if self.comp_views not in COMP_VIEWS:
-            raise ValueError(f"comp_views: expected one of {COMP_VIEWS}, got {self.comp_views!r}")
-        if self.comp_depth not in COMP_DEPTH_MODES:
-            raise ValueError(f"comp_depth: expected one of {COMP_DEPTH_MODES}, got {self.comp_depth!r}")
-        if (isinstance(self.comp_depth_scale, bool) or not isinstance(self.comp_depth_scale, (int, float))
-                or not 0 < self.comp_depth_scale < float("inf")):
+            if not 0 <= getattr(self, name) < float("inf"):
+                raise ValueError(f"{name}: expected a finite number >= 0, got {getattr(self, name)!r}")
+        if not 0 < self.comp_depth_scale < float("inf"):
             raise ValueError(f"comp_depth_scale: expected a finite number > 0, got {self.comp_depth_scale!r}")
-        if self.masked_lpips not in MASKED_LPIPS_MODES:
-            raise ValueError(f"masked_lpips: expected one of {MASKED_LPIPS_MODES}, got {self.masked_lpips!r}")
-        if not isinstance(self.lpips_required, bool):
-            raise TypeError(f"lpips_required: expected a bool, got {type(self.lpips_required).__name__}")
-        if self.vgg_weights is not None and not isinstance(self.vgg_weights, (str, os.PathLike)):
-            raise TypeError(f"vgg_weights: expected a path string or None, got {type(self.vgg_weights).__name__}")
 
     @property
     def uses_lpips(self) -> bool:
@@ -150,15 +157,18 @@ def masked_depth_l1(
 
 
 def masked_lpips(
-    lpips: LpipsMetric, pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *, mode: str = "masked_image"
+    lpips: LpipsMetric, pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *,
+    mode: MaskedLpips = MaskedLpips.MASKED_IMAGE,
 ) -> torch.Tensor:
     """Masked LPIPS of images [V, H, W, 3] with mask [V, H, W] (``mode`` as in the module docstring)."""
+    try:
+        mode = MaskedLpips(mode)
+    except ValueError:
+        raise ValueError(f"mode: expected one of {[m.value for m in MaskedLpips]}, got {mode!r}") from None
     m = _mask_weights(mask, pred.shape[:3], pred.dtype)
-    if mode == "masked_image":
+    if mode is MaskedLpips.MASKED_IMAGE:
         return lpips(pred * m[..., None], target * m[..., None]).mean()
-    if mode == "spatial":
-        return (lpips(pred, target, spatial=True) * m).sum() / m.sum().clamp_min(1)
-    raise ValueError(f"mode: expected one of {MASKED_LPIPS_MODES}, got {mode!r}")
+    return (lpips(pred, target, spatial=True) * m).sum() / m.sum().clamp_min(1)
 
 
 class FocusGSLoss(nn.Module):
@@ -237,7 +247,7 @@ class FocusGSLoss(nn.Module):
             comp = comp + cfg.lambda_comp_lpips * terms["comp_lpips"]
         depth_mask = mask if depth_mask is None else depth_mask
         check_tensor("comp_depth", depth, tuple(depth_mask.shape))
-        if cfg.comp_depth == "robust":
+        if cfg.comp_depth is CompDepth.ROBUST:
             valid = target_depth > 0
             as_bool = depth_mask if depth_mask.dtype == torch.bool else depth_mask == 1
             terms["comp_depth"] = masked_depth_l1(depth, target_depth, as_bool & valid,

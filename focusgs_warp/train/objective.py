@@ -23,6 +23,7 @@ from focusgs_warp.data.sample import Sample, Views
 from focusgs_warp.geometry import pixel_rays
 from focusgs_warp.model.decoder import Render, render
 from focusgs_warp.model.query_sources import liftable, manifold_mask, mask_head_loss
+from focusgs_warp.train.losses import CompViews
 
 
 def points_in_range(views: Views, depth: torch.Tensor, volume_range) -> torch.Tensor:
@@ -98,7 +99,7 @@ class Objective:
             mask = volume_range_mask(sample, (cfg.volume.pc_range if recon.volume is not None
                                               else cfg.ambiguity.volume_range))
         depth_in = dict(comp_target_depth=sample.pseudo_depth, depth_weights=sample.pseudo_conf)
-        if self.loss.config.comp_views == "inputs":
+        if self.loss.config.comp_views is CompViews.INPUTS:
             extra = render(recon.extra, sample.inputs)
             return dict(comp_rgb=extra.rgb, comp_target_rgb=sample.inputs.images, comp_depth=extra.depth,
                         ambiguity_mask=mask, **depth_in)

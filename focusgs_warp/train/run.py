@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import yaml
 
-from focusgs_warp.config import from_dict, load_yaml, to_dict
+from focusgs_warp.config import check_fields, from_dict, load_yaml, to_dict
 from focusgs_warp.data.online import OnlineConfig
 from focusgs_warp.data.registry import DataConfig
 from focusgs_warp.model.focusgs import FocusGSConfig
@@ -37,6 +37,7 @@ class RunConfig:
     row: str = "focusgs"
 
     def __post_init__(self) -> None:
+        check_fields(self)
         check_run_config(self)
 
 

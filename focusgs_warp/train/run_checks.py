@@ -6,10 +6,12 @@ pass (e.g. fewer camera embeddings than the dataset has cameras) fails with its 
 
 from __future__ import annotations
 
+from focusgs_warp import paper
 from focusgs_warp.config import ConfigError
+from focusgs_warp.data.registry import DataKind
 from focusgs_warp.model.presets import ROWS
 
-RIG_CAMERAS = {"synthetic": 6, "omniscene": 6}
+RIG_CAMERAS = {DataKind.SYNTHETIC: paper.NUM_VIEWS, DataKind.OMNISCENE: paper.NUM_VIEWS}
 """Input cameras per sample of each dataset kind (nuScenes' six-camera rig)."""
 
 
@@ -19,7 +21,7 @@ def check_run_config(cfg) -> None:
         raise ConfigError(f"row: expected one of {', '.join(ROWS)}, got {cfg.row!r}")
     cameras = RIG_CAMERAS.get(cfg.data.kind)
     if cameras is not None and cfg.model.pixel.num_views < cameras:
-        raise ConfigError(f"model.pixel.num_views: expected >= {cameras} (data.kind {cfg.data.kind!r} has "
+        raise ConfigError(f"model.pixel.num_views: expected >= {cameras} (data.kind {cfg.data.kind.value!r} has "
                           f"{cameras} input cameras per sample), got {cfg.model.pixel.num_views}")
     if cfg.data.resolution is not None and min(cfg.data.resolution) < 16:
         raise ConfigError(f"data.resolution: expected [H, W] with H, W >= 16, got {list(cfg.data.resolution)}")

@@ -24,6 +24,7 @@ under way) and re-raises.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import itertools
 import logging
 import math
@@ -91,6 +92,14 @@ def move_to_device(obj, device: torch.device):
     if callable(getattr(obj, "to", None)):
         return obj.to(device)
     return obj
+
+
+def _trainer_dict(cfg: TrainerConfig) -> dict:
+    """The trainer options as a checkpoint stores them: ``dataclasses.asdict`` with enums as their values, so the
+    checkpoint loads with ``weights_only=True`` (tuples stay tuples, as in the checkpoints written before)."""
+    def plain(items):
+        return {k: v.value if isinstance(v, enum.Enum) else v for k, v in items}
+    return dataclasses.asdict(cfg, dict_factory=plain)
 
 
 class _SkipSampler(Sampler):
@@ -365,7 +374,7 @@ class Trainer:
     # ---------------------------------------------------------------------------------- checkpoints
     def _checkpoint_extra(self) -> dict:
         return {**self.extra, "steps_per_epoch": self.steps_per_epoch, "world_size": self.info.world_size,
-                "trainer": dataclasses.asdict(self.cfg), "schedule": resume_policy.schedule_to_dict(self.schedule)}
+                "trainer": _trainer_dict(self.cfg), "schedule": resume_policy.schedule_to_dict(self.schedule)}
 
     def _write_checkpoint(self, rngs: list) -> str:
         """Write the current step's checkpoint with the per-rank RNG states ``rngs`` (rank 0 only)."""
@@ -405,7 +414,7 @@ class Trainer:
         saved_config = saved.get("config")
         if saved_config and self.migrate_config is not None:
             saved_config = self.migrate_config(saved_config)
-        changes = resume_policy.refused_changes(extra.get("trainer"), dataclasses.asdict(self.cfg),
+        changes = resume_policy.refused_changes(extra.get("trainer"), _trainer_dict(self.cfg),
                                                 saved_config, self.config_dict)
         resume_policy.check_resume_config(path, changes)  # before anything is restored or written
         loaded = load_checkpoint(path, model=self.model, optimizer=self.optimizer, scheduler=self.scheduler,

@@ -6,7 +6,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from focusgs_warp.precision import check_precision
+from focusgs_warp.config import check_fields
+from focusgs_warp.precision import Precision
 from focusgs_warp.train.schedule import WarmupCosine
 
 
@@ -34,7 +35,7 @@ class TrainerConfig:
     """Max global L2 norm of the gradients (0 disables clipping; the norm is still logged)."""
     amp: bool = False
     """float16 autocast + GradScaler. CUDA only: asking for it on CPU is a ValueError, not a silent no-op."""
-    precision: str = "fp32"
+    precision: Precision = Precision.FP32
     """"fp32" or "bf16" (bfloat16 autocast of the networks, TF32 matmuls, no loss scaling; Gaussians, Warp ops
     and losses stay float32: focusgs_warp.precision). Excludes ``amp``."""
     log_every: int = 10
@@ -61,30 +62,23 @@ class TrainerConfig:
     """Write TensorBoard events (skipped with a warning when tensorboard is not installed)."""
 
     def __post_init__(self) -> None:
+        check_fields(self)
         ints = {"max_steps": 1, "batch_size": 1, "warmup_steps": 0, "log_every": 1, "preview_every": 0,
                 "checkpoint_every": 0, "seed": 0, "num_workers": 0}
         for name, minimum in ints.items():
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-                raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
-        if self.keep_checkpoints is not None and (isinstance(self.keep_checkpoints, bool) or
-                                                  not isinstance(self.keep_checkpoints, int) or
-                                                  self.keep_checkpoints < 1):
+            if getattr(self, name) < minimum:
+                raise ValueError(f"{name}: expected an int >= {minimum}, got {getattr(self, name)!r}")
+        if self.keep_checkpoints is not None and self.keep_checkpoints < 1:
             raise ValueError(f"keep_checkpoints: expected an int >= 1 or None, got {self.keep_checkpoints!r}")
         for name in ("lr", "backbone_lr_mult", "weight_decay", "min_lr_ratio", "grad_clip"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
-                raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+            if not 0 <= getattr(self, name) < math.inf:
+                raise ValueError(f"{name}: expected a finite number >= 0, got {getattr(self, name)!r}")
         if self.lr == 0:
             raise ValueError("lr: expected a number > 0, got 0")
         WarmupCosine(self.warmup_steps, self.max_steps, self.min_lr_ratio)  # checks warmup <= max, ratio <= 1
-        for name in ("amp", "find_unused_parameters", "progress_bar", "tensorboard"):
-            if not isinstance(getattr(self, name), bool):
-                raise TypeError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
-        check_precision(self.precision)
-        if self.amp and self.precision != "fp32":
-            raise ValueError(f"precision: {self.precision!r} excludes amp=True (float16); choose one")
-        if not isinstance(self.out_dir, str) or not self.out_dir:
+        if self.amp and self.precision is not Precision.FP32:
+            raise ValueError(f"precision: {self.precision.value!r} excludes amp=True (float16); choose one")
+        if not self.out_dir:
             raise ValueError(f"out_dir: expected a non-empty path string, got {self.out_dir!r}")
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import get_args
-
 import pytest
 
 from focusgs_warp.config import ConfigError
@@ -13,7 +11,7 @@ from focusgs_warp.data.registry import DATASETS, DataConfig, DataKind, open_data
 
 def test_every_kind_has_one_opener():
     """The closed set of ``data.kind`` and the registry's keys are the same; an unknown kind cannot register."""
-    assert set(DATASETS) == set(get_args(DataKind))
+    assert set(DATASETS) == set(DataKind)
     with pytest.raises(ValueError, match="kind"):
         register("no_such_kind")(lambda cfg, split: None)
 

@@ -98,8 +98,15 @@ def test_tau_g_scales_with_the_pixel_footprint():
     assert bool(query_sources.manifold_mask(depth[:, :, :30], unscaled).any())
     with pytest.raises(ValueError, match="tau_g_reference_width"):
         AmbiguityConfig(tau_g_reference_width=0)
-    with pytest.raises(ValueError, match="query_weighting"):
+    with pytest.raises(ValueError, match=r"query_weighting: expected one of \['pixel', 'length'\]"):
         AmbiguityConfig(query_weighting="area")
+
+
+def test_query_weightings_are_the_samplers():
+    """The config's closed set of weightings is the one ``ops.sampling.sample_queries`` accepts."""
+    from focusgs_warp.ops.sampling import WEIGHTINGS
+
+    assert {w.value for w in query_sources.QueryWeighting} == set(WEIGHTINGS)
 
 
 def test_fill_depth_holes_keeps_valid_pixels_and_fills_from_the_neighbourhood():
