@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from focusgs_warp.model.presets import ROWS
+from focusgs_warp.configs import ROWS
 
 
 def count(minimum: int):
@@ -32,7 +32,7 @@ def size_hw(text: str) -> tuple[int, int]:
 
 
 def rows(text: str) -> str:
-    """Comma-separated rows of :mod:`focusgs_warp.model.presets` (returned unchanged)."""
+    """Comma-separated table rows of :data:`focusgs_warp.configs.ROWS` (returned unchanged)."""
     names = [r.strip() for r in text.split(",") if r.strip()]
     unknown = [r for r in names if r not in ROWS]
     if not names or unknown:

@@ -76,7 +76,7 @@ the two rows agree; a model with `depth_residual=True` would correct it by up to
 """),
     ("code", r"""
 from focusgs_warp.model.focusgs import FocusGS
-from focusgs_warp.model.presets import preset
+from focusgs_warp.presets import preset
 
 config = preset("focusgs", scale="cpu", n_queries=4000)
 model = FocusGS(config).to(DEVICE).eval()

@@ -64,7 +64,7 @@ checks.
     ("code", r"""
 from focusgs_warp.eval.metrics import psnr, ssim
 from focusgs_warp.model.focusgs import FocusGS
-from focusgs_warp.model.presets import preset
+from focusgs_warp.presets import preset
 from focusgs_warp.ops.ambiguity import ambiguity_mask
 from focusgs_warp.model.decoder import render
 

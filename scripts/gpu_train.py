@@ -2,7 +2,7 @@
 
     python scripts/gpu_train.py --row focusgs --out $OUT [--minutes 7] [--work /tmp/run] [key.path=value ...]
 
-1. ``configs/gpu/<row>.yaml`` (+ overrides) with ``data.kind=online``: the train and test streets are generated
+1. the row at the ``gpu`` scale (``focusgs_warp/configs``; + overrides) with ``data.kind=online``: the train and test streets are generated
    in parallel on the machine's cores (``data.root``), bins are ray-cast on the GPU at every step.
 2. ``focusgs train`` in a subprocess; after ``--minutes`` it gets SIGTERM, saves a checkpoint and stops (the
    schedule is ``trainer.max_steps``: choose it so the run ends inside the budget, then SIGTERM never fires).
@@ -96,7 +96,7 @@ def main() -> int:
     os.makedirs(a.work, exist_ok=True)
     log = os.path.join(a.work, f"{a.row}.log")
     run_dir = os.path.join(a.work, a.row)
-    cfg = ["--config", f"configs/gpu/{a.row}.yaml"]
+    cfg = ["--row", a.row, "--scale", "gpu"]
     over = [f"trainer.out_dir={run_dir}", "trainer.progress_bar=false", f"data.root={a.work}/streets", *a.overrides]
     t0 = time.time()
     py = [sys.executable, "-m", "focusgs_warp.cli"]

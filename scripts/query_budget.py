@@ -28,7 +28,7 @@ from focusgs_warp.model import query_sources  # noqa: E402
 from focusgs_warp.model.depth_fill import fill_depth_holes  # noqa: E402
 from focusgs_warp.model.focusgs import Reconstruction  # noqa: E402
 from focusgs_warp.model.gaussians import Gaussians  # noqa: E402
-from focusgs_warp.model.presets import preset  # noqa: E402
+from focusgs_warp.presets import preset  # noqa: E402
 
 BINS = (0, 10, 20, 50, 100, 150, float("inf"))
 

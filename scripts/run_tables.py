@@ -3,9 +3,9 @@
     python scripts/run_tables.py --scale tiny --rows pixel_baseline,focusgs,omni_like --steps 200 --schedule-steps 400
     python scripts/run_tables.py --scale tiny --rows ... --steps 200 --eval-only    # reuse runs/<scale>/<name>
 
-A row is ``name`` (a config ``configs/<scale>/<name>.yaml``) or ``name:config:key=value[:key=value ...]`` (a
-config plus dotted overrides, e.g. ``nq625:focusgs:model.completion.n_queries=625``). Each row trains with
-``focusgs train --config configs/<scale>/<config>.yaml trainer.max_steps=SCHEDULE trainer.out_dir=runs/<scale>/<name>``
+A row is ``name`` (a table row, ``focusgs_warp/configs/row/<name>.yaml``) or ``name:config:key=value[:key=value ...]``
+(a table row plus dotted overrides, e.g. ``nq625:focusgs:model.completion.n_queries=625``). Each row trains with
+``focusgs train --row <config> --scale <scale> trainer.max_steps=SCHEDULE trainer.out_dir=runs/<scale>/<name>``
 (resuming an existing run) and is stopped by SIGTERM once its step-STEPS checkpoint exists, so every row is
 compared at the same step of the same learning-rate schedule; then ``focusgs eval`` runs on the config's eval
 split. The tables go to docs/results/tables_<scale>.md / .json with the command, the machine and the steps:
@@ -58,7 +58,7 @@ def train(scale: str, name: str, config: str, overrides: list[str], steps: int, 
     target = os.path.join(ckpt_dir, f"step_{steps:08d}.pt")
     if os.path.exists(target):
         return out
-    cmd = [sys.executable, "-m", "focusgs_warp.cli", "train", "--config", f"configs/{scale}/{config}.yaml",
+    cmd = [sys.executable, "-m", "focusgs_warp.cli", "train", "--row", config, "--scale", scale,
            f"trainer.max_steps={schedule}", f"trainer.out_dir={out}", "trainer.progress_bar=false",
            "trainer.keep_checkpoints=null", *overrides]  # keep every checkpoint: a later resume must not rotate STEPS out
     if os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir):

@@ -18,27 +18,27 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from focusgs_warp.bench.model import synthetic_sample
+from focusgs_warp.configs import SCALES
 from focusgs_warp.model.focusgs import FocusGS
+from focusgs_warp.presets import run_preset
 from focusgs_warp.train.cli_train import make_loss_fn
 from focusgs_warp.train.losses import FocusGSLoss, LossConfig
 from focusgs_warp.train.objective import Objective
 from focusgs_warp.train.distributed import cleanup, setup_distributed
-from focusgs_warp.config import apply_overrides, to_dict
-from focusgs_warp.train.run import SCALES, run_config_from_dict, run_preset
 from focusgs_warp.train.trainer import Trainer
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--steps", type=int, default=20)
-parser.add_argument("--scale", default="paper", choices=sorted(SCALES))
+parser.add_argument("--scale", default="paper", choices=SCALES)
 parser.add_argument("--amp", action="store_true", help="trainer.amp: float16 autocast + GradScaler (CUDA)")
 parser.add_argument("--tag", default="", help="suffix of the JSON file name")
 parser.add_argument("overrides", nargs="*", help="dotted key=value overrides of the run config")
 args = parser.parse_args()
 steps, scale, amp = args.steps, args.scale, args.amp
 out = os.environ.get("OUT", ".")
-(height, width), _, _ = SCALES[scale]
 info = setup_distributed("auto")
-cfg = run_config_from_dict(apply_overrides(to_dict(run_preset("focusgs", scale)), args.overrides))
+cfg = run_preset("focusgs", scale, args.overrides)
+height, width = cfg.data.resolution
 run_dir = os.path.join(os.environ.get("TMPDIR", "/tmp"), f"train_throughput_{os.getpid() if info.rank == 0 else 'r'}")
 tcfg = dataclasses.replace(cfg.trainer, max_steps=steps, warmup_steps=2, out_dir=run_dir, progress_bar=False,
                            tensorboard=False, preview_every=0, checkpoint_every=0, log_every=1, amp=amp)

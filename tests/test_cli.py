@@ -9,7 +9,6 @@ from focusgs_warp.cli import main
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 SCENE = os.path.join(ROOT, "scenes", "street_0001.usda")
-CONFIG = os.path.join(ROOT, "configs", "tiny", "focusgs.yaml")
 
 
 def test_build_train_resume_eval_render_export(tmp_path):
@@ -19,7 +18,7 @@ def test_build_train_resume_eval_render_export(tmp_path):
         assert main(["data", "build", "--scenes", SCENE, "--out", data, "--split", split, "--resolution", "40x72",
                      "--samples-per-scene", "1", "--no-progress", "--spp", "1"]) == 0
     out = str(tmp_path / "run")
-    common = ["--config", CONFIG, "--device", "cpu", f"data.root={data}", f"trainer.out_dir={out}",
+    common = ["--row", "focusgs", "--scale", "tiny", "--device", "cpu", f"data.root={data}", f"trainer.out_dir={out}",
               "trainer.warmup_steps=1", "trainer.progress_bar=false", "model.completion.n_queries=100",
               "model.completion.n_blocks=1", "trainer.tensorboard=false", "trainer.preview_every=0"]
     assert main(["train", *common, "trainer.max_steps=2"]) == 0

@@ -17,7 +17,6 @@ from focusgs_warp.train.checkpoint import list_checkpoints
 from tiny_model import tiny_train_args
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
-CONFIG = os.path.join(ROOT, "configs", "tiny", "focusgs.yaml")
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +46,12 @@ def test_config_errors(tmp_path, capsys):
                              ("model.ambiguity.depth_range=[100, 0]", "model.ambiguity.depth_range: expected min < max"),
                              ("model.pixel.num_views=5", "model.pixel.num_views: expected >= 6"),
                              ("row=xyz", "row: expected one of")):
-        _one_line_error(capsys, ["train", "--config", CONFIG, override], needle)
+        _one_line_error(capsys, ["train", "--row", "focusgs", "--scale", "tiny", override], needle)
+    _one_line_error(capsys, ["train", "--row", "focusgs"], "--row and --scale")
+    _one_line_error(capsys, ["train"], "no config", "--config FILE")
+    bad.write_text("trainer:\n  max_step: 5\n")
+    _one_line_error(capsys, ["train", "--row", "focusgs", "--scale", "tiny", "--config", str(bad)], "bad.yaml",
+                    "trainer.max_step: unknown key")
 
 
 def test_checkpoint_errors(tmp_path, capsys, checkpoint):

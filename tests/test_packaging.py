@@ -1,4 +1,5 @@
-"""Packaging: kernels/ ships as focusgs_warp.kernels (regular and editable installs), never as `kernels`."""
+"""Packaging: kernels/ ships as focusgs_warp.kernels (regular and editable installs), never as `kernels`; the run
+configs ship with the package."""
 
 import os
 import subprocess
@@ -18,6 +19,8 @@ def test_wheel_maps_kernels_into_the_package_and_imports_from_a_fresh_venv(tmp_p
     names = zipfile.ZipFile(wheel).namelist()
     assert "focusgs_warp/kernels/raster_composite.py" in names
     assert "focusgs_warp/assets/demo.pt" in names
+    assert {"focusgs_warp/configs/base.yaml", "focusgs_warp/configs/scale/paper.yaml",
+            "focusgs_warp/configs/row/focusgs.yaml"} <= set(names)
     assert {n.split("/")[0] for n in names} == {"focusgs_warp", wheel.name.split("-")[0] + "-0.1.0.dist-info"}
     env_dir = tmp_path / "venv"
     venv.create(env_dir, with_pip=True)
@@ -27,6 +30,9 @@ def test_wheel_maps_kernels_into_the_package_and_imports_from_a_fresh_venv(tmp_p
     probe = "import focusgs_warp.kernels as k, importlib.util as u; print(k.__file__); print(u.find_spec('kernels'))"
     out = subprocess.run([py, "-c", probe], check=True, capture_output=True, text=True, cwd=str(tmp_path)).stdout
     assert "site-packages/focusgs_warp/kernels/__init__.py" in out and out.strip().endswith("None")
+    probe = "from focusgs_warp.configs import CONFIG_DIR, ROWS, SCALES; print(CONFIG_DIR, len(ROWS), len(SCALES))"
+    out = subprocess.run([py, "-c", probe], check=True, capture_output=True, text=True, cwd=str(tmp_path)).stdout
+    assert "site-packages/focusgs_warp/configs 11 4" in out
 
 
 def test_editable_install_imports_kernels_from_the_source_tree():

@@ -9,9 +9,9 @@ import torch
 
 from focusgs_warp.config import to_dict
 from focusgs_warp.model.focusgs import FocusGS
+from focusgs_warp.presets import run_preset
 from focusgs_warp.restore import model_from_checkpoint
 from focusgs_warp.train.checkpoint import FORMAT
-from focusgs_warp.train.run import run_preset
 
 
 def _old_layout(weight: float) -> dict:

@@ -5,15 +5,14 @@ Imported as ``tiny_model``: pytest puts ``tests/`` (the folder of the root conft
 
 import dataclasses
 import math
-import os
 
 import torch
 
 from focusgs_warp.data.sample import Sample, Views
 from focusgs_warp.geometry import look_at_viewmat
 from focusgs_warp.model.focusgs import FocusGSConfig
-from focusgs_warp.model.presets import preset
 from focusgs_warp.model.volume_branch import VolumeBranchConfig
+from focusgs_warp.presets import preset
 
 YAWS = (0.0, -55.0, 55.0, 180.0, 110.0, -110.0)
 
@@ -42,7 +41,6 @@ def tiny_config(row: str, n_queries=200) -> FocusGSConfig:
 
 def tiny_train_args(data: str, out: str, *extra: str) -> list[str]:
     """``focusgs train`` arguments of a seconds-long CPU run on :func:`tiny_dataset`."""
-    config = os.path.join(os.path.dirname(__file__), "..", "configs", "tiny", "focusgs.yaml")
-    return ["train", "--config", config, "--device", "cpu", f"data.root={data}", f"trainer.out_dir={out}",
-            "trainer.warmup_steps=1", "trainer.progress_bar=false", "model.completion.n_queries=50",
+    return ["train", "--row", "focusgs", "--scale", "tiny", "--device", "cpu", f"data.root={data}",
+            f"trainer.out_dir={out}", "trainer.warmup_steps=1", "trainer.progress_bar=false", "model.completion.n_queries=50",
             "model.completion.n_blocks=1", "trainer.tensorboard=false", "trainer.preview_every=0", *extra]

@@ -29,15 +29,16 @@ from collections import defaultdict
 
 import torch
 
-from focusgs_warp import cli_types
+from focusgs_warp import cli_types, paper
 from focusgs_warp.bench.raster import surround_viewmats
 from focusgs_warp.bench.timing import synchronize, time_median_ms
 from focusgs_warp.config import apply_overrides, from_dict, to_dict
 from focusgs_warp.data.sample import Sample, Views
 from focusgs_warp.model.decoder import render
 from focusgs_warp.model.focusgs import FocusGS, FocusGSConfig
-from focusgs_warp.model.presets import preset, scaled_queries
+from focusgs_warp.configs import SCALES
 from focusgs_warp.precision import autocast, check_precision, configure
+from focusgs_warp.presets import preset, scale_resolution, scaled_queries
 from focusgs_warp.report import device_name, environment, print_table, write_json
 from focusgs_warp.train.losses import FocusGSLoss, LossConfig
 from focusgs_warp.train.objective import Objective
@@ -49,11 +50,11 @@ STAGES = ("backbone", "pixel", "queries", "completion", "volume", "render")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None, help="cpu or cuda[:i] (default: cuda if available)")
     parser.add_argument("--rows", default=DEFAULT_ROWS, type=cli_types.rows,
-                        help="comma-separated rows of focusgs_warp.model.presets")
-    parser.add_argument("--scale", choices=("paper", "gpu", "cpu", "tiny"), default=None,
+                        help="comma-separated table rows (focusgs_warp/configs/row/)")
+    parser.add_argument("--scale", choices=SCALES, default=None,
                         help="preset scale (default: paper on CUDA, cpu on CPU)")
     parser.add_argument("--resolution", default=None, type=cli_types.size_hw,
-                        help="HxW (default 224x400 for paper, 112x200 for gpu and cpu, 56x100 for tiny)")
+                        help="HxW (default: the scale's data.resolution, 224x400 for paper)")
     parser.add_argument("--precision", default=None, help="comma-separated fp32,bf16 (default: both on CUDA, fp32 on CPU)")
     parser.add_argument("--repeats", type=cli_types.count(1), default=None, help="timed runs per row (default 10 GPU, 2 CPU)")
     parser.add_argument("--warmup", type=cli_types.count(0), default=2, help="untimed runs first (compiles, allocator)")
@@ -109,7 +110,7 @@ def model_config(row: str, scale: str, height: int, width: int, overrides, weigh
 
     import torchvision
 
-    cfg = preset(row, scale=scale, n_queries=scaled_queries(60_000, height, width))
+    cfg = preset(row, scale=scale, n_queries=scaled_queries(paper.N_QUERIES, height, width))
     if overrides:
         cfg = from_dict(FocusGSConfig, apply_overrides(to_dict(cfg), overrides), path="model")
     bb = cfg.backbone
@@ -210,8 +211,7 @@ def _parse(args):
         raise SystemExit("--device: cuda requested but CUDA is not available (use --device cpu)")
     on_gpu = device.type == "cuda"
     scale = args.scale or ("paper" if on_gpu else "cpu")
-    height, width = args.resolution or {"paper": (224, 400), "gpu": (112, 200), "cpu": (112, 200),
-                                        "tiny": (56, 100)}[scale]
+    height, width = args.resolution or scale_resolution(scale)
     precisions = [check_precision(p.strip(), name="--precision").value
                   for p in (args.precision or ("fp32,bf16" if on_gpu else "fp32")).split(",") if p.strip()]
     repeats = args.repeats or (10 if on_gpu else 2)

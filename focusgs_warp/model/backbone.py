@@ -97,22 +97,6 @@ class BackboneConfig:
             raise ValueError(f"name: expected one of {sorted(RESNETS)}, got {self.name!r}")
         check_positive_int("fpn_channels", self.fpn_channels)
 
-    @staticmethod
-    def paper(weights_path: str | None = None) -> "BackboneConfig":
-        """ResNet-50 + FPN-128, frozen BN, DINO weights required (Omni-Scene / FocusGS setting)."""
-        return BackboneConfig(name="resnet50", fpn_channels=128, weights_path=weights_path, frozen_bn=True,
-                              allow_random_init=False)
-
-    @staticmethod
-    def tiny() -> "BackboneConfig":
-        """The demo / test trunk: :class:`TinyTrunk` + FPN 32 (a checkpoint of a few MB)."""
-        return BackboneConfig(name="tiny", fpn_channels=32, frozen_bn=False)
-
-    @staticmethod
-    def light() -> "BackboneConfig":
-        """ResNet-18 + FPN-64 with trainable BN, for CPU training from scratch."""
-        return BackboneConfig(name="resnet18", fpn_channels=64, frozen_bn=False)
-
 
 @dataclass
 class WeightsReport:

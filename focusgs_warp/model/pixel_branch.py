@@ -136,21 +136,6 @@ class PixelBranchConfig:
         """Whether the head has a depth channel."""
         return (not self.use_depth_init) or self.depth_residual
 
-    @staticmethod
-    def paper(*, use_depth_init: bool = True) -> "PixelBranchConfig":
-        """Omni-Scene widths (128, 256, 512, 512), 8 heads, SR (8, 8, 4, 2), C = 128; attention per view at the
-        two fine levels (as Omni-Scene's released processor does everywhere) and joint over the views at the
-        two coarse ones, where it is cheap (chosen from the cost arithmetic, not yet timed: README, "Speed work")."""
-        return PixelBranchConfig(use_depth_init=use_depth_init, attn_scopes=("view", "view", "joint", "joint"))
-
-    @staticmethod
-    def light(*, in_channels: int = 64, use_depth_init: bool = True) -> "PixelBranchConfig":
-        """A CPU-sized branch: C = 32, widths (32, 48, 64), attention on the two coarse levels."""
-        return PixelBranchConfig(
-            in_channels=in_channels, channels=32, use_depth_init=use_depth_init,
-            unet_channels=(32, 48, 64), attn_sr_ratios=(0, 4, 2), num_heads=2, norm_groups=8,
-        )
-
 
 class ResBlock(nn.Module):
     """GroupNorm-SiLU-Conv3x3 twice plus a (1x1 when widths differ) skip, [V, C_in, h, w] -> [V, C_out, h, w]."""

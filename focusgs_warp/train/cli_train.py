@@ -1,7 +1,9 @@
-"""``focusgs train --config configs/<scale>/<row>.yaml [key.path=value ...]``.
+"""``focusgs train --row ROW --scale SCALE [--config FILE] [key.path=value ...]`` (or ``--config FILE`` alone).
 
+The config: the table row at the scale (``focusgs_warp/configs``, composed by :mod:`focusgs_warp.presets`), then
+the YAML file (a whole run config, or changes to the row), then the overrides; ``--print-config`` shows it.
 CPU or CUDA (``--device``, default the best available); multi-GPU / multi-node under ``torchrun``
-(NCCL on GPUs, Gloo on CPU), e.g. ``torchrun --nproc_per_node 2 -m focusgs_warp.cli train --config ...``.
+(NCCL on GPUs, Gloo on CPU), e.g. ``torchrun --nproc_per_node 2 -m focusgs_warp.cli train --row ...``.
 """
 
 from __future__ import annotations
@@ -14,19 +16,27 @@ import sys
 import torch
 
 from focusgs_warp.config import to_dict
+from focusgs_warp.configs import ROWS, SCALES
 from focusgs_warp.data.registry import open_dataset
 from focusgs_warp.model.decoder import render
 from focusgs_warp.model.focusgs import FocusGS
+from focusgs_warp.presets import load_run_config
 from focusgs_warp.train.distributed import cleanup, setup_distributed
 from focusgs_warp.train.logging import normalize_image
 from focusgs_warp.train.losses import FocusGSLoss
 from focusgs_warp.train.objective import Objective
-from focusgs_warp.train.run import load_run_config, migrate_run_config
+from focusgs_warp.train.run import config_yaml, migrate_run_config
 from focusgs_warp.train.trainer import Trainer
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, help="run config YAML (see configs/)")
+    parser.add_argument("--row", choices=ROWS, default=None, metavar="ROW",
+                        help=f"table row, with --scale (focusgs_warp/configs/row/): {', '.join(ROWS)}")
+    parser.add_argument("--scale", choices=SCALES, default=None, metavar="SCALE",
+                        help=f"scale, with --row (focusgs_warp/configs/scale/): {', '.join(SCALES)}")
+    parser.add_argument("--config", default=None,
+                        help="run config YAML: a whole config, or with --row/--scale the changes to that row")
+    parser.add_argument("--print-config", action="store_true", help="print the config as YAML and exit")
     parser.add_argument("--device", default=None, help="auto | cpu | cuda (overrides trainer.device)")
     parser.add_argument("--resume", nargs="?", const=True, default=False,
                         help="continue from the latest checkpoint in trainer.out_dir, or from the given file")
@@ -83,9 +93,12 @@ def provenance(model, loss) -> dict:
 
 
 def main(args) -> int:
-    cfg = load_run_config(args.config, args.overrides)
+    cfg = load_run_config(args.config, args.overrides, row=args.row, scale=args.scale)
     if args.device is not None:
         cfg = dataclasses.replace(cfg, trainer=dataclasses.replace(cfg.trainer, device=args.device))
+    if args.print_config:
+        print(config_yaml(cfg), end="")
+        return 0
     info = setup_distributed(cfg.trainer.device)
     try:
         dataset = open_dataset(cfg.data, cfg.data.train_split)

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from focusgs_warp import paper
 from focusgs_warp.config import ConfigError
+from focusgs_warp.configs import ROWS
 from focusgs_warp.data.registry import DataKind
-from focusgs_warp.model.presets import ROWS
 
 RIG_CAMERAS = {DataKind.SYNTHETIC: paper.NUM_VIEWS, DataKind.OMNISCENE: paper.NUM_VIEWS}
 """Input cameras per sample of each dataset kind (nuScenes' six-camera rig)."""

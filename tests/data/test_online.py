@@ -202,9 +202,8 @@ def test_focusgs_train_runs_on_the_online_kind(tmp_path):
 
     from focusgs_warp.cli import main
 
-    config = os.path.join(os.path.dirname(__file__), "..", "..", "configs", "tiny", "focusgs.yaml")
     out = tmp_path / "run"
-    assert main(["train", "--config", config, "--device", "cpu", "data.kind=online", f"data.root={tmp_path / 's'}",
+    assert main(["train", "--row", "focusgs", "--scale", "tiny", "--device", "cpu", "data.kind=online", f"data.root={tmp_path / 's'}",
                  "data.online.train_scenes=1", "data.online.spp=1", "data.online.device=cpu",
                  f"trainer.out_dir={out}", "trainer.max_steps=1", "trainer.warmup_steps=1",
                  "trainer.progress_bar=false", "trainer.tensorboard=false", "trainer.preview_every=0",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import pytest
 import torch
@@ -17,6 +18,10 @@ from focusgs_warp.model.backbone import (
     load_dino_resnet50,
     load_resnet_weights,
 )
+from focusgs_warp.presets import preset
+
+LIGHT = BackboneConfig(name="resnet18", fpn_channels=64, frozen_bn=False)
+"""ResNet-18 + FPN 64 with trainable BN (the cpu scale's backbone), for tests that train from scratch."""
 
 
 def _reference_state(name: str) -> dict[str, torch.Tensor]:
@@ -25,19 +30,20 @@ def _reference_state(name: str) -> dict[str, torch.Tensor]:
     return getattr(torchvision.models, name)(weights=None).state_dict()
 
 
-def test_light_backbone_shapes(device):
-    """The light preset returns 4 FPN levels of 64 channels at strides 4, 8, 16, 32, stride 4 first."""
-    model = Backbone(BackboneConfig.light()).to(device)
+def test_cpu_scale_backbone_shapes(device):
+    """The cpu scale's backbone returns 4 FPN levels of 64 channels at strides 4, 8, 16, 32, stride 4 first."""
+    model = Backbone(preset("focusgs", scale="cpu").backbone).to(device)
     levels = model(torch.rand(2, 32, 48, 3, device=device))
     assert [tuple(t.shape) for t in levels] == [(2, 64, 8, 12), (2, 64, 4, 6), (2, 64, 2, 3), (2, 64, 1, 2)]
     assert model.strides == (4, 8, 16, 32) and model.out_channels == 64
 
 
 def test_paper_backbone_resnet50_fpn128(tmp_path):
-    """The paper preset is ResNet-50 with frozen BN and a 128-channel FPN (weights from a file the test writes)."""
+    """The paper scale's backbone is ResNet-50 with frozen BN and a 128-channel FPN (weights from a file the test
+    writes)."""
     path = tmp_path / "resnet50.pth"
     torch.save(torchvision.models.resnet50(weights=None).state_dict(), path)
-    model = Backbone(BackboneConfig.paper(str(path)))
+    model = Backbone(dataclasses.replace(preset("focusgs").backbone, weights_path=str(path)))
     assert model.initialisation == f"weights:{path}"
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
     assert any(isinstance(m, FrozenBatchNorm2d) for m in model.modules())
@@ -48,9 +54,9 @@ def test_paper_backbone_resnet50_fpn128(tmp_path):
 
 
 def test_paper_backbone_without_weights_is_refused():
-    """The paper preset never trains from random weights by accident; random + frozen BN is refused too."""
+    """The paper scale never trains from random weights by accident; random + frozen BN is refused too."""
     with pytest.raises(ValueError, match="weights_path"):
-        Backbone(BackboneConfig.paper())
+        Backbone(preset("focusgs").backbone)
     with pytest.raises(ValueError, match="frozen_bn"):
         Backbone(BackboneConfig(name="resnet18", fpn_channels=32, frozen_bn=True))
     explicit = BackboneConfig(name="resnet50", fpn_channels=128, frozen_bn=False, allow_random_init=True)
@@ -61,7 +67,7 @@ def test_paper_backbone_without_weights_is_refused():
 
 def test_gradients_reach_all_backbone_parameters():
     """Every trainable backbone parameter (trunk and FPN) gets a non-zero gradient."""
-    model = Backbone(BackboneConfig.light())
+    model = Backbone(LIGHT)
     levels = model(torch.rand(2, 32, 32, 3))
     sum((lv * torch.randn_like(lv)).sum() for lv in levels).backward()
     for name, p in model.named_parameters():
@@ -86,7 +92,7 @@ def test_bad_config_names_field(kwargs, field, exc):
 
 def test_channel_first_images_rejected():
     """Channel-first images are rejected with an error naming ``images``."""
-    model = Backbone(BackboneConfig.light())
+    model = Backbone(LIGHT)
     with pytest.raises(ValueError, match="images"):
         model(torch.rand(1, 3, 32, 32))
 

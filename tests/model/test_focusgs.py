@@ -5,10 +5,11 @@ import dataclasses
 import pytest
 import torch
 
+from focusgs_warp.configs import ROWS
 from focusgs_warp.geometry import project_points
 from focusgs_warp.model.focusgs import FocusGS, Reconstruction
 from focusgs_warp.model.query_sources import QuerySource, sample_anchors
-from focusgs_warp.model.presets import ROWS, preset, scaled_queries
+from focusgs_warp.presets import preset, scaled_queries
 
 from tiny_model import tiny_config, tiny_sample
 

@@ -15,8 +15,14 @@ from focusgs_warp.model.pixel_branch import CrossViewAttention, PixelBranch, Pix
 V, H, W = 6, 32, 48
 
 
+LIGHT = PixelBranchConfig(in_channels=64, channels=32, unet_channels=(32, 48, 64), attn_sr_ratios=(0, 4, 2),
+                          num_heads=2, norm_groups=8)
+"""A CPU-sized branch (the cpu scale's widths, without its depth residual): C = 32, attention on the two
+coarse levels."""
+
+
 def _tiny(**change) -> PixelBranchConfig:
-    """A test-sized branch (smaller than the light preset): widths (16, 24), attention on level 1."""
+    """A test-sized branch (smaller than LIGHT): widths (16, 24), attention on level 1."""
     base = dict(in_channels=64, channels=16, unet_channels=(16, 24), attn_sr_ratios=(0, 2), num_heads=2,
                 norm_groups=4)
     return PixelBranchConfig(**{**base, **change})
@@ -44,7 +50,7 @@ def _inputs(cfg: PixelBranchConfig, device="cpu", v: int = V):
 
 def test_shapes_counts_and_activations(device):
     """One Gaussian per pixel, outputs of the documented shapes and activation ranges."""
-    cfg = PixelBranchConfig.light()
+    cfg = LIGHT
     model = PixelBranch(cfg).to(device)
     out = model(**_inputs(cfg, device))
     g = out.gaussians
@@ -145,7 +151,7 @@ def test_spatial_reduction_handles_odd_sizes():
 def test_gradients_reach_every_parameter(use_depth_init, residual):
     """Backbone + branch: every parameter gets a non-zero gradient from the Gaussians and features."""
     torch.manual_seed(0)
-    backbone = Backbone(BackboneConfig.light())
+    backbone = Backbone(BackboneConfig(name="resnet18", fpn_channels=64, frozen_bn=False))
     cfg = _tiny(use_depth_init=use_depth_init, depth_residual=residual, attn_sr_ratios=(2, 2))
     branch = PixelBranch(cfg)
     inputs = _inputs(cfg)
@@ -206,7 +212,7 @@ def test_grad_checkpointing_matches_plain():
 def test_bad_config_names_field(change, field):
     """Invalid config values raise an error naming the field."""
     with pytest.raises((ValueError, TypeError), match=field):
-        PixelBranchConfig(**{**PixelBranchConfig.light().__dict__, **change})
+        PixelBranchConfig(**{**LIGHT.__dict__, **change})
 
 
 def test_list_widths_become_tuples():
@@ -270,7 +276,7 @@ def test_attn_scopes_config_is_validated_and_used_per_level():
     """attn_scopes has one entry per level from ("joint", "view"); the U-Net's blocks follow it."""
     from focusgs_warp.model.pixel_branch import CrossViewAttention, MultiViewUNet
 
-    cfg = PixelBranchConfig.light()
+    cfg = LIGHT
     with pytest.raises(ValueError, match="attn_scopes"):
         dataclasses.replace(cfg, attn_scopes=("view",))
     with pytest.raises(ValueError, match="attn_scopes"):

@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 import torch
 
+from focusgs_warp.configs import ROWS
 from focusgs_warp.geometry import project_points
 from focusgs_warp.model import query_sources
 from focusgs_warp.model.depth_fill import fill_depth_holes
 from focusgs_warp.model.focusgs import FocusGS, Reconstruction
-from focusgs_warp.model.presets import ROWS, preset
 from focusgs_warp.model.query_sources import (MASKS, AmbiguityConfig, QuerySource, oracle_error_mask, random_mask,
                                               rgb_edge_mask)
+from focusgs_warp.presets import preset
 
 from tiny_model import tiny_config, tiny_sample
 

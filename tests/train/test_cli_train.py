@@ -62,12 +62,11 @@ def test_provenance_says_what_the_run_used(tmp_path):
 
 
 def test_another_seed_gives_other_initial_weights(tmp_path, tiny_dataset):
+    from focusgs_warp.presets import run_preset
     from focusgs_warp.train.cli_train import build_model
-    from focusgs_warp.train.run import load_run_config
 
-    config = os.path.join(ROOT, "configs", "tiny", "focusgs.yaml")
-    a, seed_a = build_model(load_run_config(config))
-    b, seed_b = build_model(load_run_config(config, ["trainer.seed=1"]))
+    a, seed_a = build_model(run_preset("focusgs", "tiny"))
+    b, seed_b = build_model(run_preset("focusgs", "tiny", ["trainer.seed=1"]))
     assert (seed_a, seed_b) == (0, 1)
     assert not torch.equal(next(a.parameters()), next(b.parameters()))
 

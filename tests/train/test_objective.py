@@ -5,7 +5,7 @@ import dataclasses
 import torch
 
 from focusgs_warp.model.focusgs import FocusGS
-from focusgs_warp.model.presets import preset
+from focusgs_warp.presets import preset
 from focusgs_warp.train.losses import FocusGSLoss, LossConfig
 from focusgs_warp.train.objective import Objective, volume_range_mask
 
@@ -159,7 +159,7 @@ def test_paper_scale_refuses_random_backbone_and_requires_lpips():
     """The paper run preset needs DINO weights (error otherwise) and makes LPIPS required."""
     import pytest
 
-    from focusgs_warp.train.run import run_preset
+    from focusgs_warp.presets import run_preset
 
     cfg = run_preset("focusgs", "paper")
     assert cfg.loss.lpips_required and not cfg.model.backbone.allow_random_init
