@@ -110,7 +110,7 @@ def _checked(path: str, layer, where: str) -> dict:
     try:
         check_layer(RunConfig, layer, path=where)
     except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
+        raise type(exc)(f"{path}: {exc}") from None
     return layer or {}
 
 
