@@ -4,16 +4,14 @@ counts and latency, written as JSON and a markdown table.
 Protocol (Omni-Scene's, ``shared/reference/protocols_and_baselines.md`` 1.8-1.9):
 - PSNR / SSIM / LPIPS per target image, averaged over the views of a sample, then over samples.
   ``all`` = every target (18 for driving samples, including the 6 re-rendered inputs), ``novel`` = the
-  targets flagged novel (12).
-- PCC between the rendered accumulated depth and the relative-depth reference, over all pixels of the
-  sample's views (one value per sample), averaged over samples.
-- LPIPS is reported as null with the reason when its VGG weights are not available locally.
-- Latency: CUDA-synchronised wall clock after ``warmup`` samples, batch 1: reconstruction (backbone ->
-  all Gaussians), render per view, and total for all target views.
-- Mask diagnostics (rows whose queries come from a 2D mask): recall / precision / IoU of that mask against
-  the oracle error mask of the same model's G_base rendered at the input views (top
-  ``ambiguity.oracle_top_fraction`` error pixels per view; paper Tab. "ambiguity masks against high-error
-  regions"), pooled over the pixels of a sample's views, averaged over samples; computed after the timings.
+  targets flagged novel (12), ``input`` = the re-rendered inputs (6; pixel-aligned Gaussians should
+  reproduce them).
+- Regions (``regions``; where completion acts, issue "A trained FocusGS"): at every target view, the
+  ambiguity manifold of the ground-truth depth with the query rule (``ambiguity`` options: scaled tau_g,
+  dilation, the clip range), the same pixels for every row. PSNR of the pooled pixels inside and outside
+  it per sample, the fraction it covers, and for rows with extra Gaussians (completion / volume) their
+  share of the rendered weight inside and outside (the sum of G_comp's compositing weights in G_final).
+  None when the targets have no ground-truth depth (real data).
 """
 
 from __future__ import annotations
@@ -27,7 +25,8 @@ import torch
 from focusgs_warp.eval import metrics
 from focusgs_warp.eval.masks import mask_scores
 from focusgs_warp.model.decoder import render
-from focusgs_warp.model.query_sources import VOLUME_SOURCES, oracle_target
+from focusgs_warp.model.gaussians import Gaussians
+from focusgs_warp.model.query_sources import VOLUME_SOURCES, liftable, manifold_mask, oracle_target
 from focusgs_warp.precision import autocast
 from focusgs_warp.report import device_name
 
@@ -39,12 +38,15 @@ class EvalResult:
     samples: int
     all: dict[str, float | None]
     novel: dict[str, float | None]
+    input: dict[str, float | None]
     counts: dict[str, float]
     latency_ms: dict[str, float]
     device: str
     lpips_note: str = ""
     mask: dict[str, float | None] | None = None
     """Mean recall / precision / IoU / fraction of the query mask against the oracle error mask, or None."""
+    regions: dict[str, float | None] | None = None
+    """Means of the per-sample region scores (module docstring), or None."""
     per_sample: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -56,7 +58,7 @@ class EvalResult:
 
         lines = [f"### {title}" if title else "", f"{self.samples} samples on {self.device}", "",
                  "| views | PSNR | SSIM | LPIPS | PCC |", "|---|---|---|---|---|"]
-        for name in ("all", "novel"):
+        for name in ("all", "novel", "input"):
             m = getattr(self, name)
             lines.append(f"| {name} | {f(m['psnr'], 2)} | {f(m['ssim'])} | {f(m['lpips'])} | {f(m['pcc'])} |")
         c, t = self.counts, self.latency_ms
@@ -68,6 +70,11 @@ class EvalResult:
             m = self.mask
             lines.append(f"Query mask vs oracle error mask: recall {f(m['recall'])}, precision {f(m['precision'])}, "
                          f"IoU {f(m['iou'])} (mask covers {f(m['fraction'])} of the input pixels)")
+        if self.regions is not None:
+            r = self.regions
+            lines.append(f"Ambiguity regions at the targets (cover {f(r['fraction'])}): PSNR inside {f(r['psnr_in'], 2)}, "
+                         f"outside {f(r['psnr_out'], 2)}; extra Gaussians' share of the rendered weight inside "
+                         f"{f(r['extra_weight_in'])}, outside {f(r['extra_weight_out'])}")
         if self.lpips_note:
             lines.append(f"LPIPS: {self.lpips_note}")
         return "\n".join(lines)
@@ -105,16 +112,40 @@ def evaluate_sample(model, sample, *, lpips_fn=None, score_mask: bool = True, pr
     gt = sample.targets.images
     row = {"key": sample.key, "all": _scores(pred, gt, lpips_fn), "counts": recon.counts()}
     novel = [i for i, n in enumerate(sample.novel) if n] if sample.novel else []
-    row["novel"] = _scores(pred[novel], gt[novel], lpips_fn) if novel else None
+    inputs = [i for i, n in enumerate(sample.novel) if not n] if sample.novel else []
     ref = sample.target_rel_depth
     row["all"]["pcc"] = None if ref is None else float(metrics.pcc(out.depth, ref))
-    if row["novel"] is not None:
-        row["novel"]["pcc"] = None if ref is None else float(metrics.pcc(out.depth[novel], ref[novel]))
+    for name, views in (("novel", novel), ("input", inputs)):
+        row[name] = _scores(pred[views], gt[views], lpips_fn) if views else None
+        if row[name] is not None:
+            row[name]["pcc"] = None if ref is None else float(metrics.pcc(out.depth[views], ref[views]))
     views = sample.targets.count
     row["latency_ms"] = {"reconstruction": (t1 - t0) * 1e3, "render_per_view": (t2 - t1) * 1e3 / views,
                          "total": (t2 - t0) * 1e3}
     row["mask"] = _mask_scores(model, recon, sample) if score_mask else None
+    row["regions"] = _region_scores(model.config, recon, sample, pred) if score_mask else None
     return row
+
+
+def _region_scores(config, recon, sample, pred) -> dict[str, float | None] | None:
+    """PSNR inside / outside the targets' ambiguity regions and the extra Gaussians' weight share (module docstring)."""
+    depth = sample.targets.depths
+    if depth is None:
+        return None
+    region = manifold_mask(depth, config.ambiguity) & liftable(depth, config.ambiguity)[1]
+    err = (pred - sample.targets.images).square().mean(-1)
+    psnr = lambda m: float(-10 * torch.log10(err[m].mean().clamp_min(1e-10))) if m.any() else None  # noqa: E731
+    scores = {"fraction": float(region.float().mean()), "psnr_in": psnr(region), "psnr_out": psnr(~region),
+              "extra_weight_in": None, "extra_weight_out": None}
+    if recon.extra is not None:
+        # colour 1 on the extra Gaussians, 0 on G_base, black background: the red channel is their weight sum
+        g = recon.gaussians
+        marker = torch.zeros_like(g.colors)
+        marker[recon.base.count:] = 1.0
+        weight = render(Gaussians(g.means, g.quats, g.scales, g.opacities, marker), sample.targets).rgb[..., 0]
+        scores["extra_weight_in"] = float(weight[region].mean()) if region.any() else None
+        scores["extra_weight_out"] = float(weight[~region].mean()) if (~region).any() else None
+    return scores
 
 
 def _mask_scores(model, recon, sample) -> dict[str, float] | None:
@@ -132,9 +163,16 @@ def _mean(rows, key, metric):
     return statistics.fmean(vals) if vals else None
 
 
-def _mean_mask(rows) -> dict[str, float | None] | None:
-    scored = [r["mask"] for r in rows if r.get("mask") is not None]
-    return {k: statistics.fmean(m[k] for m in scored) for k in scored[0]} if scored else None
+def _mean_of(rows, key) -> dict[str, float | None] | None:
+    """Per-entry means of the dicts ``row[key]`` (entries that are None in a sample are left out)."""
+    scored = [r[key] for r in rows if r.get(key) is not None]
+    if not scored:
+        return None
+    out = {}
+    for k in scored[0]:
+        vals = [m[k] for m in scored if m[k] is not None]
+        out[k] = statistics.fmean(vals) if vals else None
+    return out
 
 
 def evaluate(model, samples, *, device, warmup: int = 2, lpips_fn=None, lpips_note: str = "",
@@ -152,10 +190,12 @@ def evaluate(model, samples, *, device, warmup: int = 2, lpips_fn=None, lpips_no
         samples=len(rows),
         all={m: _mean(rows, "all", m) for m in names},
         novel={m: _mean(rows, "novel", m) for m in names},
+        input={m: _mean(rows, "input", m) for m in names},
         counts={k: statistics.fmean(r["counts"][k] for r in rows) for k in rows[0]["counts"]},
         latency_ms={k: statistics.median(r["latency_ms"][k] for r in timed) for k in timed[0]["latency_ms"]},
         device=device_name(device),
         lpips_note=lpips_note,
-        mask=_mean_mask(rows),
+        mask=_mean_of(rows, "mask"),
+        regions=_mean_of(rows, "regions"),
         per_sample=rows,
     )

@@ -1,4 +1,7 @@
-"""evaluate_sample / evaluate: the query-mask diagnostics against the oracle error mask."""
+"""evaluate_sample / evaluate: the query-mask diagnostics against the oracle error mask, input-view scores and
+the ambiguity-region scores."""
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -21,6 +24,25 @@ def _numpy_oracle(render: np.ndarray, gt: np.ndarray, fraction: float) -> np.nda
         order = np.lexsort((np.arange(h * w), -err[i]))  # by error descending, then index ascending
         out[i, order[:keep]] = True
     return out.reshape(v, h, w)
+
+
+def _numpy_manifold(depth: np.ndarray, amb) -> np.ndarray:
+    """The query rule's region of a depth map, recounted (ops/ambiguity.py's equations): central differences
+    without the 1/2 of the clipped depth with replicated borders, E >= tau_g, k x k dilation ignoring
+    out-of-image pixels, then only pixels strictly inside the clip range (numpy, independent)."""
+    lo, hi = amb.depth_range
+    z = np.pad(np.clip(depth, lo, hi), ((0, 0), (1, 1), (1, 1)), mode="edge")
+    gx = z[:, 1:-1, 2:] - z[:, 1:-1, :-2]
+    gy = z[:, 2:, 1:-1] - z[:, :-2, 1:-1]
+    edge = np.hypot(gx, gy) >= amb.threshold(depth.shape[-1])
+    v, h, w = depth.shape
+    r = amb.kernel_size // 2
+    padded = np.pad(edge, ((0, 0), (r, r), (r, r)))
+    dilated = np.zeros_like(edge)
+    for dy in range(amb.kernel_size):
+        for dx in range(amb.kernel_size):
+            dilated |= padded[:, dy:dy + h, dx:dx + w]
+    return dilated & (depth > lo) & (depth < hi)
 
 
 @pytest.mark.parametrize("row", ["focusgs", "mask_random"])
@@ -64,3 +86,43 @@ def test_evaluate_averages_mask_scores_over_samples():
     assert res.mask["recall"] == pytest.approx((rows[0]["mask"]["recall"] + rows[1]["mask"]["recall"]) / 2)
     assert "Query mask vs oracle error mask" in res.markdown()
     assert evaluate(FocusGS(tiny_config("pixel_baseline")).eval(), samples, device="cpu", warmup=0).mask is None
+
+
+def test_input_views_and_regions_match_an_independent_recount():
+    """``input`` scores the re-rendered inputs; region PSNRs and the completion's weight share equal numpy
+    recounts from the brute-force reference renderer (with 0/1 colours marking G_comp)."""
+    torch.manual_seed(0)
+    model = FocusGS(tiny_config("focusgs")).eval()
+    sample = dataclasses.replace(tiny_sample(height=16, width=32), novel=[True, True, False, True, False, True])
+    res = evaluate_sample(model, sample)
+    n_novel, n_input = sum(sample.novel), len(sample.novel) - sum(sample.novel)
+    assert n_novel > 0 and n_input > 0
+    # per-image PSNRs averaged: the mean over all targets is the view-weighted mean of the two groups
+    assert res["all"]["psnr"] == pytest.approx((res["novel"]["psnr"] * n_novel + res["input"]["psnr"] * n_input)
+                                               / (n_novel + n_input), rel=1e-5)
+    with torch.no_grad():
+        recon = model(sample)
+        g, t = recon.gaussians, sample.targets
+        rgb, _, alpha = rasterize_reference(g.means, g.quats, g.scales, g.opacities, g.colors, t.viewmats, t.Ks,
+                                            t.width, t.height)
+        marker = torch.zeros_like(g.colors)
+        marker[recon.base.count:] = 1.0
+        weight, _, _ = rasterize_reference(g.means, g.quats, g.scales, g.opacities, marker, t.viewmats, t.Ks,
+                                           t.width, t.height)
+    regions = res["regions"]
+    region = _numpy_manifold(t.depths.numpy(), model.config.ambiguity)
+    err = ((rgb.clamp(0, 1) - t.images) ** 2).mean(-1).numpy().astype(np.float64)
+    w = weight[..., 0].numpy()
+    assert 0 < region.mean() < 1
+    assert regions["fraction"] == pytest.approx(region.mean(), abs=1e-6)
+    assert regions["psnr_in"] == pytest.approx(-10 * np.log10(err[region].mean()), abs=1e-3)
+    assert regions["psnr_out"] == pytest.approx(-10 * np.log10(err[~region].mean()), abs=1e-3)
+    assert regions["extra_weight_in"] == pytest.approx(w[region].mean(), abs=1e-4)
+    assert regions["extra_weight_out"] == pytest.approx(w[~region].mean(), abs=1e-4)
+    assert 0 < regions["extra_weight_in"] < alpha.numpy()[region].mean() + 1e-6
+
+
+def test_rows_without_extra_gaussians_report_no_weight_share():
+    torch.manual_seed(0)
+    regions = evaluate_sample(FocusGS(tiny_config("pixel_baseline")).eval(), tiny_sample())["regions"]
+    assert regions["psnr_in"] is not None and regions["extra_weight_in"] is None
