@@ -8,6 +8,12 @@ Key layout (int64, sorted over ``32 + tile_bits + image_bits`` bits):
 ``image << (tile_bits + 32) | tile << 32 | float32_bits(depth)``; depths are >= near_plane > 0, so
 their IEEE bits sort like the numbers. The sort is stable: equal depths keep pair order.
 
+Tile test (AccuTile-style, Speedy-Splat): a Gaussian goes to a tile of its extent box only when its
+ellipse at the compositing cut-off (``0.5 d^T conic d <= ln(255 o)``, i.e. alpha >= 1/255) reaches the
+rectangle of the tile's pixel centres: the exact minimum of the quadratic form over that rectangle is
+compared with the level (plus a relative margin of ``LEVEL_MARGIN`` for rounding), so a skipped tile is one
+where compositing would have skipped every pixel anyway. Images are unchanged; only the pairs drop.
+
 Parameter packs (integer only, so one struct serves both float types): ``RasterGrid`` (image and tile
 sizes) and ``RasterTiles`` (a grid plus each tile's run in the sorted pairs).
 """
@@ -22,6 +28,7 @@ from focusgs_warp.kernels.raster_project import RasterSplats, raster_pair_index
 wp.set_module_options({"enable_backward": False})
 
 TILE = 16  # tile side in pixels (a CUDA block of compositing is one tile)
+LEVEL_MARGIN = 1e-3  # relative slack on the cut-off level: rounding never drops a tile with a composited pixel
 
 
 @wp.struct
@@ -79,17 +86,46 @@ def raster_tile_box(m: Any, e: Any, width: int, height: int) -> wp.vec4i:
     return wp.vec4i(x0 // TILE, x1 // TILE, y0 // TILE, y1 // TILE)
 
 
+@wp.func
+def raster_sigma(c: Any, dx: Any, dy: Any):
+    return type(dx)(0.5) * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy
+
+
+@wp.func
+def raster_tile_reached(m: Any, c: Any, level: Any, tx: int, ty: int, width: int, height: int) -> bool:
+    """Whether ``min 0.5 d^T c d`` over the tile's pixel centres' rectangle (d = m - p) is <= ``level``."""
+    x0 = type(level)(tx * TILE) + type(level)(0.5)
+    y0 = type(level)(ty * TILE) + type(level)(0.5)
+    x1 = type(level)(wp.min(tx * TILE + TILE, width) - 1) + type(level)(0.5)
+    y1 = type(level)(wp.min(ty * TILE + TILE, height) - 1) + type(level)(0.5)
+    if m[0] >= x0 and m[0] <= x1 and m[1] >= y0 and m[1] <= y1:
+        return True
+    # outside the rectangle the convex form's minimum lies on its border: minimise along each side
+    best = raster_sigma(c, m[0] - x0, wp.clamp(-c[1] * (m[0] - x0) / c[2], m[1] - y1, m[1] - y0))
+    best = wp.min(best, raster_sigma(c, m[0] - x1, wp.clamp(-c[1] * (m[0] - x1) / c[2], m[1] - y1, m[1] - y0)))
+    best = wp.min(best, raster_sigma(c, wp.clamp(-c[1] * (m[1] - y0) / c[0], m[0] - x1, m[0] - x0), m[1] - y0))
+    best = wp.min(best, raster_sigma(c, wp.clamp(-c[1] * (m[1] - y1) / c[0], m[0] - x1, m[0] - x0), m[1] - y1))
+    return best <= level
+
+
+@wp.func
+def raster_cutoff_level(o: Any):
+    """The compositing cut-off of opacity ``o`` as a level of ``0.5 d^T conic d``, with the margin."""
+    return wp.log(type(o)(255.0) * o) * (type(o)(1.0) + type(o)(LEVEL_MARGIN)) + type(o)(LEVEL_MARGIN)
+
+
 @wp.kernel
 def raster_bin_count(
     grid: RasterGrid,
     splats: Any,
     extents: wp.array(dtype=Any),
+    opacities: wp.array(dtype=Any),
     image_view: wp.array(dtype=int),
     image_range: wp.array(dtype=wp.vec2i),
     # outputs
     counts: wp.array(dtype=int),
 ):
-    """counts[image * N + n] = tiles touched by Gaussian n in image (0 when culled or outside its range)."""
+    """counts[image * N + n] = tiles reached by Gaussian n in image (0 when culled or outside its range)."""
     tid = wp.tid()
     img, n = raster_pair_index(tid, grid.n_gaussians)
     r = image_range[img]
@@ -99,10 +135,16 @@ def raster_bin_count(
     e = extents[pair]
     if e[0] <= type(e[0])(0.0):
         return
-    b = raster_tile_box(splats.means2d[pair], e, grid.width, grid.height)
-    if b[0] > b[1] or b[2] > b[3]:
-        return
-    counts[tid] = (b[1] - b[0] + 1) * (b[3] - b[2] + 1)
+    m = splats.means2d[pair]
+    b = raster_tile_box(m, e, grid.width, grid.height)
+    c = splats.conics[pair]
+    level = raster_cutoff_level(opacities[n])
+    count = int(0)
+    for ty in range(b[2], b[3] + 1):
+        for tx in range(b[0], b[1] + 1):
+            if raster_tile_reached(m, c, level, tx, ty, grid.width, grid.height):
+                count += 1
+    counts[tid] = count
 
 
 @wp.kernel
@@ -110,6 +152,7 @@ def raster_bin_emit(
     grid: RasterGrid,
     splats: Any,
     extents: wp.array(dtype=Any),
+    opacities: wp.array(dtype=Any),
     image_view: wp.array(dtype=int),
     counts: wp.array(dtype=int),
     offsets: wp.array(dtype=int),
@@ -123,12 +166,17 @@ def raster_bin_emit(
         return
     img, n = raster_pair_index(tid, grid.n_gaussians)
     pair = image_view[img] * grid.n_gaussians + n
-    b = raster_tile_box(splats.means2d[pair], extents[pair], grid.width, grid.height)
+    m = splats.means2d[pair]
+    b = raster_tile_box(m, extents[pair], grid.width, grid.height)
+    c = splats.conics[pair]
+    level = raster_cutoff_level(opacities[n])
     dbits = raster_float_bits(wp.float32(splats.depths[pair]))
     head = wp.int64(img) << wp.int64(grid.tile_bits + 32)
     j = offsets[tid]
     for ty in range(b[2], b[3] + 1):
         for tx in range(b[0], b[1] + 1):
+            if not raster_tile_reached(m, c, level, tx, ty, grid.width, grid.height):
+                continue
             keys[j] = head | (wp.int64(ty * grid.tiles_x + tx) << wp.int64(32)) | dbits
             pair_ids[j] = pair
             j += 1
@@ -156,8 +204,10 @@ def raster_bin_ranges(
         tile_end[cur] = n_isect
 
 
-overload_floats(raster_bin_count, lambda s: {"splats": RasterSplats[s], "extents": wp.array(dtype=vec(2, s))})
-overload_floats(raster_bin_emit, lambda s: {"splats": RasterSplats[s], "extents": wp.array(dtype=vec(2, s))})
+_BIN_TYPES = lambda s: {"splats": RasterSplats[s], "extents": wp.array(dtype=vec(2, s)),  # noqa: E731
+                        "opacities": wp.array(dtype=s)}
+overload_floats(raster_bin_count, _BIN_TYPES)
+overload_floats(raster_bin_emit, _BIN_TYPES)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -182,19 +232,21 @@ def raster_tiles(grid: RasterGrid, tile_start: wp.array, tile_end: wp.array, pai
     return fill_struct(RasterTiles, grid=grid, tile_start=tile_start, tile_end=tile_end, pair_ids=pair_ids)
 
 
-def raster_bin_count_launch(grid: RasterGrid, splats, extents: wp.array, image_view: wp.array,
+def raster_bin_count_launch(grid: RasterGrid, splats, extents: wp.array, opacities: wp.array, image_view: wp.array,
                             image_range: wp.array, counts: wp.array) -> None:
-    """Tiles touched per (image, Gaussian) into zero-initialised ``counts [I*N]``."""
+    """Tiles reached per (image, Gaussian) into zero-initialised ``counts [I*N]`` (``splats`` with conics)."""
     if counts.shape[0]:
-        wp.launch(raster_bin_count, dim=counts.shape[0], inputs=[grid, splats, extents, image_view, image_range],
+        wp.launch(raster_bin_count, dim=counts.shape[0],
+                  inputs=[grid, splats, extents, opacities, image_view, image_range],
                   outputs=[counts], device=counts.device)
 
 
-def raster_bin_emit_launch(grid: RasterGrid, splats, extents: wp.array, image_view: wp.array, counts: wp.array,
-                           offsets: wp.array, keys: wp.array, pair_ids: wp.array) -> None:
+def raster_bin_emit_launch(grid: RasterGrid, splats, extents: wp.array, opacities: wp.array, image_view: wp.array,
+                           counts: wp.array, offsets: wp.array, keys: wp.array, pair_ids: wp.array) -> None:
     """Keys and pair ids of every intersection, at the exclusive-scan ``offsets`` of ``counts``."""
     if counts.shape[0]:
-        wp.launch(raster_bin_emit, dim=counts.shape[0], inputs=[grid, splats, extents, image_view, counts, offsets],
+        wp.launch(raster_bin_emit, dim=counts.shape[0],
+                  inputs=[grid, splats, extents, opacities, image_view, counts, offsets],
                   outputs=[keys, pair_ids], device=counts.device)
 
 

@@ -112,8 +112,9 @@ class Binning:
     visible: torch.Tensor  # int32 [V * N]: 1 where the pair touches at least one tile of some image
 
 
-def bin_tiles(means2d, extents, depths, image_view, image_range, n, width, height) -> Binning:
-    """Count, emit and radix-sort the tile intersections of every image (no gradients)."""
+def bin_tiles(means2d, conics, opacities, extents, depths, image_view, image_range, n, width, height) -> Binning:
+    """Count, emit and radix-sort the tile intersections of every image (no gradients): the tiles of each
+    pair's extent box that its ellipse at the alpha cut-off reaches (kernels/raster_binning.py)."""
     runtime.init()
     from focusgs_warp.kernels import raster_binning as kb
 
@@ -128,9 +129,9 @@ def bin_tiles(means2d, extents, depths, image_view, image_range, n, width, heigh
     tile_start = torch.zeros(n_images << grid.tile_bits, dtype=torch.int32, device=device)
     tile_end = torch.zeros(n_images << grid.tile_bits, dtype=torch.int32, device=device)
     with runtime.stream_scope(device):
-        splats = _splats(means2d, torch.empty(0, 3, dtype=means2d.dtype, device=device), depths)
-        ext = wp_view(extents, _vec(2, means2d.dtype))
-        kb.raster_bin_count_launch(grid, splats, ext, wp_view(image_view), wp_view(image_range, _ivec2()),
+        splats = _splats(means2d, conics, depths)
+        ext, opac = wp_view(extents, _vec(2, means2d.dtype)), wp_view(opacities)
+        kb.raster_bin_count_launch(grid, splats, ext, opac, wp_view(image_view), wp_view(image_range, _ivec2()),
                                    wp_view(counts))
         offsets = torch.cumsum(counts, 0, dtype=torch.int32) - counts
         n_isect = int(counts.sum().item()) if n > 0 else 0
@@ -138,8 +139,8 @@ def bin_tiles(means2d, extents, depths, image_view, image_range, n, width, heigh
         pair_ids = torch.empty(2 * max(n_isect, 1), dtype=torch.int32, device=device)
         if n_isect > 0:
             keys_wp, ids_wp = wp_view(keys), wp_view(pair_ids)
-            kb.raster_bin_emit_launch(grid, splats, ext, wp_view(image_view), wp_view(counts), wp_view(offsets),
-                                      keys_wp, ids_wp)
+            kb.raster_bin_emit_launch(grid, splats, ext, opac, wp_view(image_view), wp_view(counts),
+                                      wp_view(offsets), keys_wp, ids_wp)
             kb.raster_bin_sort(keys_wp, ids_wp, n_isect, end_bit=32 + grid.tile_bits + image_bits)
             kb.raster_bin_ranges_launch(keys_wp, n_isect, wp_view(tile_start), wp_view(tile_end))
     per_pair = counts.view(n_images, n)

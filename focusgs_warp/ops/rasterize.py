@@ -115,8 +115,8 @@ def rasterize(
     means2d = means2d_flat.view(v, n, 2)
     image_view = torch.arange(v, device=means.device, dtype=torch.int32).repeat(len(ranges))
     image_range = torch.tensor(ranges, dtype=torch.int32, device=means.device).repeat_interleave(v, dim=0)
-    binning = impl.bin_tiles(means2d_flat.detach(), extents, depths.detach(), image_view, image_range, n,
-                             width, height)
+    binning = impl.bin_tiles(means2d_flat.detach(), conics.detach(), opacities.detach(), extents, depths.detach(),
+                             image_view, image_range, n, width, height)
     rgb, depth, alpha = impl.Composite.apply(means2d.reshape(v * n, 2), conics, depths, opacities, colors,
                                              backgrounds.repeat(len(ranges), 1), binning, width, height)
 

@@ -1,4 +1,6 @@
-"""raster_bin_count / _emit / _ranges (+ the sort) through their launchers against brute force over pixels."""
+"""raster_bin_count / _emit / _ranges (+ the sort) through their launchers against numpy references: the tile
+boxes by brute force over pixels, the ellipse test by its closed-form rectangle minimum, and no composited pixel
+lost (brute force over pixels)."""
 
 from __future__ import annotations
 
@@ -16,16 +18,27 @@ W, H = 37, 20  # 3 x 2 tiles, the last column and row partial
 
 
 def _splats(n_views, n, device, dtype=torch.float32):
+    """Random projected pairs: centres around the image, anisotropic 2D covariances (conics) with their
+    opacity-aware extents as the projection writes them, every 5th pair culled (extent 0)."""
     g = torch.Generator().manual_seed(11)
     m2 = (torch.rand(n_views * n, 2, generator=g, dtype=torch.float64) * torch.tensor([W + 10.0, H + 10.0]) - 5)
-    ext = torch.rand(n_views * n, 2, generator=g, dtype=torch.float64) * 12
+    angle = torch.rand(n_views * n, generator=g, dtype=torch.float64) * np.pi
+    sd = torch.rand(n_views * n, 2, generator=g, dtype=torch.float64) * torch.tensor([5.0, 1.0]) + torch.tensor([0.5, 0.3])
+    cos, sin = torch.cos(angle), torch.sin(angle)
+    rot = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
+    cov = rot @ torch.diag_embed(sd ** 2) @ rot.transpose(-1, -2) + 0.3 * torch.eye(2, dtype=torch.float64)
+    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
+    conics = torch.stack([cov[:, 1, 1] / det, -cov[:, 0, 1] / det, cov[:, 0, 0] / det], -1)
+    opac = torch.rand(n, generator=g, dtype=torch.float64) * 0.95 + 0.05
+    k = torch.sqrt(2 * torch.log(255 * opac)).repeat(n_views)
+    ext = torch.stack([k * cov[:, 0, 0].sqrt(), k * cov[:, 1, 1].sqrt()], -1)
     ext[::5] = 0.0  # culled pairs
     depth = torch.rand(n_views * n, generator=g, dtype=torch.float64) + 0.5
     depth[3] = depth[4]  # a tie keeps pair order
-    return [t.to(dtype=dtype, device=device) for t in (m2, ext, depth)]
+    return [t.to(dtype=dtype, device=device) for t in (m2, conics, opac, ext, depth)]
 
 
-def _brute_tiles(m, e):
+def _box_tiles(m, e):
     """Tiles holding a pixel whose centre lies in the box [m - e, m + e] (empty when e <= 0)."""
     if e[0] <= 0:
         return set()
@@ -36,60 +49,125 @@ def _brute_tiles(m, e):
     return {(int(y) // kb.TILE, int(x) // kb.TILE) for y in iny for x in inx}
 
 
-def _count(grid, m2, ext, depth, image_view, image_range, device):
+def _rect_min(m, c, x0, x1, y0, y1):
+    """min over [x0, x1] x [y0, y1] of 0.5 d^T C d, d = m - p (numpy float64): 0 inside, else the least of
+    the four corners and of the sides' interior stationary points."""
+    def sig(px, py):
+        dx, dy = m[0] - px, m[1] - py
+        return 0.5 * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy
+    if x0 <= m[0] <= x1 and y0 <= m[1] <= y1:
+        return 0.0
+    cands = [sig(x, y) for x in (x0, x1) for y in (y0, y1)]
+    for x in (x0, x1):  # d sigma / d py = 0 on a vertical side
+        py = m[1] + c[1] * (m[0] - x) / c[2]
+        if y0 < py < y1:
+            cands.append(sig(x, py))
+    for y in (y0, y1):
+        px = m[0] + c[1] * (m[1] - y) / c[0]
+        if x0 < px < x1:
+            cands.append(sig(px, y))
+    return min(cands)
+
+
+def _ref_tiles(m, c, o, e):
+    """The box's tiles whose pixel-centre rectangle the ellipse at the cut-off reaches (kernel's margin)."""
+    level = np.log(255 * o) * (1 + kb.LEVEL_MARGIN) + kb.LEVEL_MARGIN
+    out = set()
+    for ty, tx in _box_tiles(m, e):
+        x0, y0 = tx * kb.TILE + 0.5, ty * kb.TILE + 0.5
+        x1, y1 = min(tx * kb.TILE + kb.TILE, W) - 0.5, min(ty * kb.TILE + kb.TILE, H) - 0.5
+        if _rect_min(m, c, x0, x1, y0, y1) <= level:
+            out.add((ty, tx))
+    return out
+
+
+def _composited_tiles(m, c, o, e):
+    """Tiles with a pixel centre that compositing would draw (in the box, alpha = o exp(-sigma) >= 1/255)."""
+    xs, ys = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    dx, dy = m[0] - xs, m[1] - ys
+    sigma = 0.5 * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy
+    drawn = (o * np.exp(-sigma) >= 1 / 255) & (np.abs(dx) <= e[0]) & (np.abs(dy) <= e[1])
+    return {(int(y) // kb.TILE, int(x) // kb.TILE) for y, x in zip(*np.nonzero(drawn))}
+
+
+def _count(grid, m2, conics, opac, ext, depth, image_view, image_range, device):
     s = wp_float(m2.dtype)
-    conics = torch.empty(0, 3, dtype=m2.dtype, device=device)  # not read by the binning
     splats = kp.raster_splats(wp_view(m2, vec(2, s)), wp_view(conics, vec(3, s)), wp_view(depth))
     counts = torch.zeros(image_view.shape[0] * grid.n_gaussians, dtype=torch.int32, device=device)
     ext_wp = wp_view(ext, vec(2, s))
-    kb.raster_bin_count_launch(grid, splats, ext_wp, wp_view(image_view), wp_view(image_range, wp.vec2i),
-                               wp_view(counts))
+    kb.raster_bin_count_launch(grid, splats, ext_wp, wp_view(opac), wp_view(image_view),
+                               wp_view(image_range, wp.vec2i), wp_view(counts))
     return splats, ext_wp, counts
+
+
+def _numpy(*tensors):
+    return [t.cpu().double().numpy() for t in tensors]
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_count_matches_brute_force(device, wdev, dtype):
     """counts[image * N + n] = tiles touched inside the image's Gaussian range, 0 outside it."""
     n = 12
-    m2, ext, depth = _splats(2, n, device, dtype)
+    m2, conics, opac, ext, depth = _splats(2, n, device, dtype)
     image_view = torch.tensor([0, 1, 1], dtype=torch.int32, device=device)
     image_range = torch.tensor([[0, n], [0, n], [4, 9]], dtype=torch.int32, device=device)
     grid = kb.raster_grid(n_images=3, n_gaussians=n, width=W, height=H)
     assert (grid.tiles_x, grid.tiles_per_image, grid.tile_bits) == (3, 6, 3)
-    _, _, counts = _count(grid, m2, ext, depth, image_view, image_range, device)
-    m2n, extn = m2.cpu().numpy(), ext.cpu().numpy()
-    expect = []
+    _, _, counts = _count(grid, m2, conics, opac, ext, depth, image_view, image_range, device)
+    m2n, cn, on, extn = _numpy(m2, conics, opac, ext)
+    expect, box = [], 0
     for img, (view, (lo, hi)) in enumerate(zip([0, 1, 1], [(0, n), (0, n), (4, 9)])):
         for g in range(n):
             pair = view * n + g
-            expect.append(len(_brute_tiles(m2n[pair], extn[pair])) if lo <= g < hi else 0)
+            tiles = _ref_tiles(m2n[pair], cn[pair], on[g], extn[pair]) if lo <= g < hi else set()
+            assert _composited_tiles(m2n[pair], cn[pair], on[g], extn[pair]) <= tiles or not lo <= g < hi
+            expect.append(len(tiles))
+            box += len(_box_tiles(m2n[pair], extn[pair])) if lo <= g < hi else 0
     assert counts.cpu().tolist() == expect and sum(expect) > 0
+    assert sum(expect) < box, "the ellipse test should drop some of the boxes' tiles"
+
+
+def test_ellipse_test_keeps_every_composited_tile(device, wdev):
+    """Over many random pairs, no tile in which compositing draws a pixel is dropped (brute force over
+    pixels), and some box tiles are dropped."""
+    n = 400
+    m2, conics, opac, ext, depth = _splats(1, n, device)
+    grid = kb.raster_grid(n_images=1, n_gaussians=n, width=W, height=H)
+    image_view = torch.zeros(1, dtype=torch.int32, device=device)
+    image_range = torch.tensor([[0, n]], dtype=torch.int32, device=device)
+    _, _, counts = _count(grid, m2, conics, opac, ext, depth, image_view, image_range, device)
+    m2n, cn, on, extn = _numpy(m2, conics, opac, ext)
+    counts = counts.cpu().tolist()
+    drawn = [len(_composited_tiles(m2n[p], cn[p], on[p], extn[p])) for p in range(n)]
+    box = [len(_box_tiles(m2n[p], extn[p])) for p in range(n)]
+    assert all(d <= c <= b for d, c, b in zip(drawn, counts, box))
+    assert sum(counts) < sum(box)
 
 
 def test_emit_sort_ranges_list_each_tile_by_depth(device, wdev):
     """After emit + sort + ranges, tile slot s lists exactly its pairs, nearest first (ties in pair order)."""
     n = 12
-    m2, ext, depth = _splats(1, n, device)
+    m2, conics, opac, ext, depth = _splats(1, n, device)
     image_view = torch.zeros(1, dtype=torch.int32, device=device)
     image_range = torch.tensor([[0, n]], dtype=torch.int32, device=device)
     grid = kb.raster_grid(n_images=1, n_gaussians=n, width=W, height=H)
-    splats, ext_wp, counts = _count(grid, m2, ext, depth, image_view, image_range, device)
+    splats, ext_wp, counts = _count(grid, m2, conics, opac, ext, depth, image_view, image_range, device)
     offsets = torch.cumsum(counts, 0, dtype=torch.int32) - counts
     n_isect = int(counts.sum())
     keys = torch.empty(2 * n_isect, dtype=torch.int64, device=device)
     ids = torch.empty(2 * n_isect, dtype=torch.int32, device=device)
     keys_wp, ids_wp = wp_view(keys), wp_view(ids)
-    kb.raster_bin_emit_launch(grid, splats, ext_wp, wp_view(image_view), wp_view(counts), wp_view(offsets),
-                              keys_wp, ids_wp)
+    kb.raster_bin_emit_launch(grid, splats, ext_wp, wp_view(opac), wp_view(image_view), wp_view(counts),
+                              wp_view(offsets), keys_wp, ids_wp)
     kb.raster_bin_sort(keys_wp, ids_wp, n_isect, end_bit=32 + grid.tile_bits + 1)
     start = torch.zeros(1 << grid.tile_bits, dtype=torch.int32, device=device)
     end = torch.zeros_like(start)
     kb.raster_bin_ranges_launch(keys_wp, n_isect, wp_view(start), wp_view(end))
     ids, start, end = ids[:n_isect].cpu().tolist(), start.cpu().tolist(), end.cpu().tolist()
-    m2n, extn, dn = m2.cpu().numpy(), ext.cpu().numpy(), depth.cpu().numpy()
+    m2n, cn, on, extn, dn = _numpy(m2, conics, opac, ext, depth)
     for ty in range(2):
         for tx in range(3):
-            mine = [p for p in range(n) if (ty, tx) in _brute_tiles(m2n[p], extn[p])]
+            mine = [p for p in range(n) if (ty, tx) in _ref_tiles(m2n[p], cn[p], on[p], extn[p])]
             expect = sorted(mine, key=lambda p: (dn[p], p))
             slot = ty * 3 + tx
             assert ids[start[slot]:end[slot]] == expect
