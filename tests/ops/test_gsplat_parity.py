@@ -3,12 +3,13 @@
 gsplat (1.5.x, ``rasterize_mode="classic"``, ``packed=False``) is an independent implementation of the same
 conventions (docs/conventions.md): EWA projection with eps2d 0.3, opacity-aware extents
 ``min(3.33, sqrt(2 ln(255 o)))`` sigma per axis, alpha = min(0.99, o exp(-q/2)) skipped below 1/255, stop at
-T < 1e-4. The one known difference in what is drawn is the tile test: both bin a Gaussian to the tiles its
-extent box touches, but gsplat rounds the extent up to whole pixels (``ceil``) before the box test and we
-test the float box, so a Gaussian whose box ends within a pixel of a tile border may reach one more tile
-row/column in gsplat. Such a tile sees the Gaussian only where its alpha is near 1/255, so it moves a pixel
-by at most ~1/255 of a colour; the tolerances below are that bound (max) and float-order noise (mean).
-Gradients are compared as relative norms: gsplat accumulates them with float atomics and fast-math exp.
+T < 1e-4. The one known difference in what is drawn is the tile test: gsplat bins a Gaussian to every tile
+of its extent box after rounding the extent up to whole pixels (``ceil``); we test the float box and then
+drop the box's tiles that the ellipse at the cut-off does not reach (kernels/raster_binning.py), which only
+removes tiles where no pixel is composited. So a Gaussian whose box ends within a pixel of a tile border
+may reach one more tile row/column in gsplat; such a tile sees it only where its alpha is near 1/255, so a
+pixel moves by at most ~1/255 of a colour: the tolerances below are that bound (max) and float-order noise
+(mean). Gradients are compared as relative norms: gsplat accumulates them with float atomics and fast-math exp.
 """
 
 import pytest
