@@ -61,6 +61,7 @@ def test_checkpoint_errors(tmp_path, capsys, checkpoint):
     _one_line_error(capsys, ["eval", "--checkpoint", str(cut)], "cut.pt", "not a readable checkpoint")
     _one_line_error(capsys, ["render", "--checkpoint", checkpoint, "--index", "1", "--out", str(tmp_path / "r")],
                     "--index: expected an int in [0, 1)")
+    _one_line_error(capsys, ["eval", "--checkpoint", checkpoint, "--data-kind", "synthetic"], "--data-kind: give --data")
 
 
 def test_train_into_a_run_with_checkpoints_without_resume(tiny_dataset, capsys, checkpoint):
@@ -73,6 +74,7 @@ def test_train_into_a_run_with_checkpoints_without_resume(tiny_dataset, capsys, 
     (["bench", "model", "--resolution", "0x0"], "--resolution: expected H, W >= 16"),
     (["bench", "model", "--rows", "xyz"], "--rows: unknown row(s) ['xyz']"),
     (["bench", "raster", "--cases", "xyz"], "--cases: expected letters out of 'abc'"),
+    (["eval", "--checkpoint", "x.pt", "--data", "d", "--data-kind", "disk"], "--data-kind: invalid choice: 'disk'"),
     (["data", "build", "--scenes", "a.usda", "--out", "o", "--split", "train", "--samples-per-scene", "0"],
      "--samples-per-scene: expected an int >= 1"),
 ])

@@ -9,7 +9,8 @@ import os
 import torch
 
 from focusgs_warp.cli_types import count
-from focusgs_warp.data.registry import open_dataset
+from focusgs_warp.data.registry import DataKind, open_dataset
+from focusgs_warp.errors import UserError
 from focusgs_warp.eval.evaluate import evaluate
 from focusgs_warp.eval.metrics import LpipsMetric
 from focusgs_warp.precision import check_precision, configure
@@ -22,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default=None, help="dataset root (default: the run config's data.root)")
     parser.add_argument("--split", default=None, help="split (default: the run config's data.eval_split)")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
+    parser.add_argument("--data-kind", default=None, choices=[k.value for k in DataKind],
+                        help="kind of the --data dataset (default: the run config's data.kind; e.g. synthetic to score a model trained on the "
+                        "online kind on a `focusgs data build` folder)")
     parser.add_argument("--limit", type=count(1), default=None, help="evaluate only the first N samples")
     parser.add_argument("--warmup", type=count(0), default=2, help="samples left out of the latency medians")
     parser.add_argument("--precision", default="fp32", help="fp32 or bf16 (bfloat16 autocast of the networks)")
@@ -39,6 +43,10 @@ def main(args) -> int:
     device = torch.device(args.device) if args.device else default_device()
     model, cfg, _ = model_from_checkpoint(args.checkpoint, device=device)
     data = dataclasses.replace(cfg.data, root=args.data) if args.data else cfg.data
+    if args.data_kind is not None:
+        if args.data is None:
+            raise UserError("--data-kind: give --data too (the folder of that kind of dataset)")
+        data = dataclasses.replace(data, kind=DataKind(args.data_kind))
     dataset = open_dataset(data, args.split or data.eval_split)
     n = len(dataset) if args.limit is None else min(args.limit, len(dataset))
     lpips_fn, note = lpips_or_none(args.vgg_weights)
