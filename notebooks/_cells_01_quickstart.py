@@ -94,8 +94,9 @@ show_png(OUT / "inputs.png", np.concatenate([np.concatenate([to_uint8(im) for im
 
 The model was rebuilt from the run config stored in the checkpoint (`tiny` scale: a 0.3 M-parameter CNN trunk +
 FPN 32, a light cross-view U-Net, 3,750 completion queries, 4 blocks) and its weights loaded. It was trained for
-minutes on CPU on three other procedural streets, so expect blurry but recognisable novel views, not the
-paper's quality: the point of this notebook is the pipeline.
+about an hour on CPU on 32 other procedural streets (docs/demo_checkpoint.md), so expect soft but recognisable
+novel views (facades, windows, cars as colour blobs; no lane lines), not the paper's quality: the point of this
+notebook is the pipeline.
 """),
     ("code", r"""
 print(f"checkpoint {Path(ASSET).name}: row {run_config.row}, step {ckpt['step']}, trained at {RESOLUTION}")
