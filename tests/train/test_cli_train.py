@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 
+import pytest
 import torch
 
 from focusgs_warp.cli import main
@@ -88,8 +89,10 @@ def test_checkpoint_without_init_seed_still_loads(tmp_path):
         assert torch.equal(a, b)
 
 
-def test_sigterm_saves_then_exits_143(tmp_path, tiny_dataset):
-    """SIGTERM mid-run: a checkpoint of the stop step is written, the exit code is 143 and stderr says so."""
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_stop_signal_saves_then_exits_128_plus_it(tmp_path, tiny_dataset, sig, code):
+    """SIGTERM or a first Ctrl-C (SIGINT) mid-run: a checkpoint of the stop step is written, the exit code is
+    128 + the signal (143 / 130, so `train && eval` stops) and stderr names the signal."""
     out = tmp_path / "run"
     args = tiny_train_args(tiny_dataset, str(out), "trainer.max_steps=400", "trainer.log_every=1")
     proc = subprocess.Popen([sys.executable, "-m", "focusgs_warp.cli", *args], cwd=ROOT, stderr=subprocess.PIPE,
@@ -99,12 +102,12 @@ def test_sigterm_saves_then_exits_143(tmp_path, tiny_dataset):
         while not (metrics.is_file() and metrics.stat().st_size > 0):  # training has started
             assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
             subprocess.run(["sleep", "0.2"])
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 143, err.decode()[-2000:]
-    assert "interrupted by SIGTERM" in err.decode()
+    assert proc.returncode == code, err.decode()[-2000:]
+    assert f"interrupted by {sig.name}" in err.decode()
     step = read_checkpoint(list_checkpoints(out / "checkpoints")[-1])["step"]
     assert 0 < step < 400
