@@ -6,12 +6,22 @@ Protocol (Omni-Scene's, ``shared/reference/protocols_and_baselines.md`` 1.8-1.9)
   ``all`` = every target (18 for driving samples, including the 6 re-rendered inputs), ``novel`` = the
   targets flagged novel (12), ``input`` = the re-rendered inputs (6; pixel-aligned Gaussians should
   reproduce them).
+- PCC between the rendered accumulated depth and the relative-depth reference, over all pixels of the
+  sample's views (one value per sample), averaged over samples.
+- LPIPS is reported as null with the reason when its VGG weights are not available locally.
+- Latency: CUDA-synchronised wall clock after ``warmup`` samples, batch 1: reconstruction (backbone ->
+  all Gaussians), render per view, and total for all target views.
+- Mask diagnostics (rows whose queries come from a 2D mask): recall / precision / IoU of that mask against
+  the oracle error mask of the same model's G_base rendered at the input views (top
+  ``ambiguity.oracle_top_fraction`` error pixels per view; paper Tab. "ambiguity masks against high-error
+  regions"), pooled over the pixels of a sample's views, averaged over samples; computed after the timings.
 - Regions (``regions``; where completion acts, issue "A trained FocusGS"): at every target view, the
   ambiguity manifold of the ground-truth depth with the query rule (``ambiguity`` options: scaled tau_g,
   dilation, the clip range), the same pixels for every row. PSNR of the pooled pixels inside and outside
   it per sample, the fraction it covers, and for rows with extra Gaussians (completion / volume) their
   share of the rendered weight inside and outside (the sum of G_comp's compositing weights in G_final).
-  None when the targets have no ground-truth depth (real data).
+  None when the targets have no ground-truth depth (real data). Computed after the timings, with the mask
+  diagnostics.
 """
 
 from __future__ import annotations
@@ -95,8 +105,8 @@ def _scores(pred, target, lpips_fn) -> dict[str, float | None]:
 def evaluate_sample(model, sample, *, lpips_fn=None, score_mask: bool = True, precision: str = "fp32") -> dict:
     """Metrics, counts and timings of one sample (on the model's device).
 
-    ``score_mask=False`` skips the query-mask diagnostics (an extra G_base render at the input views), e.g.
-    in latency / memory benchmarks. ``precision`` ("fp32" | "bf16") of the networks (focusgs_warp.precision).
+    ``score_mask=False`` skips the query-mask and region diagnostics (extra renders: G_base at the input views,
+    the extra Gaussians' weights at the targets), e.g. in latency / memory benchmarks. ``precision`` ("fp32" | "bf16") of the networks (focusgs_warp.precision).
     """
     device = sample.inputs.images.device
     _sync(device)
@@ -164,15 +174,9 @@ def _mean(rows, key, metric):
 
 
 def _mean_of(rows, key) -> dict[str, float | None] | None:
-    """Per-entry means of the dicts ``row[key]`` (entries that are None in a sample are left out)."""
-    scored = [r[key] for r in rows if r.get(key) is not None]
-    if not scored:
-        return None
-    out = {}
-    for k in scored[0]:
-        vals = [m[k] for m in scored if m[k] is not None]
-        out[k] = statistics.fmean(vals) if vals else None
-    return out
+    """Per-entry means of the dicts ``row[key]`` (:func:`_mean` of each entry), or None where no row has one."""
+    scored = next((r[key] for r in rows if r.get(key) is not None), None)
+    return None if scored is None else {k: _mean(rows, key, k) for k in scored}
 
 
 def evaluate(model, samples, *, device, warmup: int = 2, lpips_fn=None, lpips_note: str = "",
