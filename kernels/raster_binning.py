@@ -23,7 +23,7 @@ from typing import Any
 import warp as wp
 
 from focusgs_warp.kernels.generic import fill_struct, overload_floats, vec
-from focusgs_warp.kernels.raster_project import RasterSplats, raster_pair_index
+from focusgs_warp.kernels.raster_project import RasterSplats, raster_cutoff_level, raster_pair_index, raster_sigma
 
 wp.set_module_options({"enable_backward": False})
 
@@ -87,11 +87,6 @@ def raster_tile_box(m: Any, e: Any, width: int, height: int) -> wp.vec4i:
 
 
 @wp.func
-def raster_sigma(c: Any, dx: Any, dy: Any):
-    return type(dx)(0.5) * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy
-
-
-@wp.func
 def raster_tile_reached(m: Any, c: Any, level: Any, tx: int, ty: int, width: int, height: int) -> bool:
     """Whether ``min 0.5 d^T c d`` over the tile's pixel centres' rectangle (d = m - p) is <= ``level``."""
     x0 = type(level)(tx * TILE) + type(level)(0.5)
@@ -109,9 +104,9 @@ def raster_tile_reached(m: Any, c: Any, level: Any, tx: int, ty: int, width: int
 
 
 @wp.func
-def raster_cutoff_level(o: Any):
+def raster_binning_level(o: Any):
     """The compositing cut-off of opacity ``o`` as a level of ``0.5 d^T conic d``, with the margin."""
-    return wp.log(type(o)(255.0) * o) * (type(o)(1.0) + type(o)(LEVEL_MARGIN)) + type(o)(LEVEL_MARGIN)
+    return raster_cutoff_level(o) * (type(o)(1.0) + type(o)(LEVEL_MARGIN)) + type(o)(LEVEL_MARGIN)
 
 
 @wp.kernel
@@ -138,7 +133,7 @@ def raster_bin_count(
     m = splats.means2d[pair]
     b = raster_tile_box(m, e, grid.width, grid.height)
     c = splats.conics[pair]
-    level = raster_cutoff_level(opacities[n])
+    level = raster_binning_level(opacities[n])
     count = int(0)
     for ty in range(b[2], b[3] + 1):
         for tx in range(b[0], b[1] + 1):
@@ -169,7 +164,7 @@ def raster_bin_emit(
     m = splats.means2d[pair]
     b = raster_tile_box(m, extents[pair], grid.width, grid.height)
     c = splats.conics[pair]
-    level = raster_cutoff_level(opacities[n])
+    level = raster_binning_level(opacities[n])
     dbits = raster_float_bits(wp.float32(splats.depths[pair]))
     head = wp.int64(img) << wp.int64(grid.tile_bits + 32)
     j = offsets[tid]

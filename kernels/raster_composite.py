@@ -21,7 +21,7 @@ import warp as wp
 
 from focusgs_warp.kernels.generic import fill_struct, float_struct, overload_floats, vec
 from focusgs_warp.kernels.raster_binning import TILE, RasterGrid, RasterTiles
-from focusgs_warp.kernels.raster_project import ALPHA_MIN, RasterSplats
+from focusgs_warp.kernels.raster_project import ALPHA_MIN, RasterSplats, raster_sigma
 
 wp.set_module_options({"enable_backward": False})
 
@@ -93,7 +93,7 @@ def raster_offset_and_sigma(m: Any, c: Any, px: Any, py: Any):
     # (dx, dy, sigma) with d = mean2d - pixel centre, sigma = 0.5 d^T conic d
     dx = m[0] - px
     dy = m[1] - py
-    return wp.vector(dx, dy, type(px)(0.5) * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy)
+    return wp.vector(dx, dy, raster_sigma(c, dx, dy))
 
 
 @wp.kernel

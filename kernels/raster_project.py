@@ -71,6 +71,18 @@ def raster_pair_index(pair: int, n_gaussians: int):
 
 
 @wp.func
+def raster_sigma(c: Any, dx: Any, dy: Any):
+    """The Gaussian's exponent ``0.5 d^T conic d`` at offset ``d = (dx, dy)`` from its centre, conic (a, b, c)."""
+    return type(dx)(0.5) * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy
+
+
+@wp.func
+def raster_cutoff_level(o: Any):
+    """``ln(255 o)``: the exponent at which ``o exp(-sigma)`` falls to ``ALPHA_MIN``, the compositing cut-off."""
+    return wp.log(type(o)(255.0) * o)
+
+
+@wp.func
 def raster_view_rotation(m: Any):
     return wp.matrix(m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2], m[2, 0], m[2, 1], m[2, 2], shape=(3, 3))
 
@@ -198,7 +210,7 @@ def raster_project_fwd(
         return
     rz = type(o)(1.0) / p[2]
     m2 = wp.vector(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
-    k = wp.sqrt(type(o)(2.0) * wp.log(type(o)(255.0) * o))
+    k = wp.sqrt(type(o)(2.0) * raster_cutoff_level(o))
     e2 = wp.vector(k * wp.sqrt(cov[0, 0]), k * wp.sqrt(cov[1, 1]))
     if not (wp.isfinite(m2) and wp.isfinite(e2)):
         return
