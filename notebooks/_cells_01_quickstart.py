@@ -4,12 +4,12 @@ CELLS = [
     ("md", r"""
 # 01 · Quickstart: scene → sample → FocusGS → novel views → USD / PLY
 
-This notebook runs the whole FocusGS pipeline once, on CPU, at the demo checkpoint's resolution (56×100):
+This notebook runs the whole FocusGS pipeline once, on CPU, at the demo checkpoint's resolution (112×200):
 
 1. generate a procedural street scene (a USD stage) and build **one benchmark sample** from it
    (6 input cameras at frame 0, 18 target views: 12 novel + the 6 inputs);
-2. reconstruct it with `FocusGS` and the small checkpoint shipped in the package (`focusgs_warp/assets/demo.pt`,
-   trained by `focusgs train`, see `docs/demo_checkpoint.md`): pixel-aligned base Gaussians `G_base` plus `N_q`
+2. reconstruct it with `FocusGS` and the checkpoint shipped in the package (`focusgs_warp/assets/demo.pt`,
+   trained by `focusgs train` on a GPU, see `docs/demo_checkpoint.md`): pixel-aligned base Gaussians `G_base` plus `N_q`
    targeted completion Gaussians `G_comp` placed on the depth-discontinuity manifold;
 3. render the 18 target views, score them (PSNR, SSIM, depth PCC);
 4. export the reconstruction as OpenUSD (`UsdVol.ParticleField3DGaussianSplat`, base and completion as separate
@@ -78,7 +78,7 @@ from focusgs_warp.demo import ASSET
 from focusgs_warp.restore import model_from_checkpoint
 
 model, run_config, ckpt = model_from_checkpoint(ASSET, device=DEVICE)  # the shipped demo checkpoint
-RESOLUTION = tuple(run_config.data.resolution)  # the resolution it was trained at (56x100)
+RESOLUTION = tuple(run_config.data.resolution)  # the resolution it was trained at (112x200)
 build_dataset([scene_path], OUT / "data", split="test", resolution=RESOLUTION, samples_per_scene=1, spp=1,
               device=DEVICE, progress=False)
 dataset = BenchmarkDataset(OUT / "data", "test")
@@ -92,11 +92,13 @@ show_png(OUT / "inputs.png", np.concatenate([np.concatenate([to_uint8(im) for im
     ("md", r"""
 ## 2. Reconstruct with FocusGS
 
-The model was rebuilt from the run config stored in the checkpoint (`tiny` scale: a 0.3 M-parameter CNN trunk +
-FPN 32, a light cross-view U-Net, 3,750 completion queries, 4 blocks) and its weights loaded. It was trained for
-about an hour on CPU on 32 other procedural streets (docs/demo_checkpoint.md), so expect soft but recognisable
-novel views (facades, windows, cars as colour blobs; no lane lines), not the paper's quality: the point of this
-notebook is the pipeline.
+The model was rebuilt from the run config stored in the checkpoint and its weights loaded. It is the `gpu`
+scale: ResNet-18 + FPN 64, a (64, 128, 192) cross-view U-Net, 15,000 completion queries in 4 blocks, 19.3 M
+parameters. It was trained for about 10 minutes on one H200 (1,315 steps) on 32 other procedural streets
+(docs/demo_checkpoint.md).
+
+Expect recognisable novel views: facades with windows, lane lines, cars, trees. Edges are soft, and a car right
+beside a side camera smears. This is not the paper's quality; the point of this notebook is the pipeline.
 """),
     ("code", r"""
 print(f"checkpoint {Path(ASSET).name}: row {run_config.row}, step {ckpt['step']}, trained at {RESOLUTION}")
