@@ -1,18 +1,21 @@
-# Two rows trained side by side on one GPU inside one call (after `. scripts/gpu/env.sh`), then evaluated;
-# usage: bash scripts/gpu/train_two.sh STEPS MINUTES   (the first row's weights come back for the demo)
-steps=${1:-2000}; minutes=${2:-7}
-timeout 60 python3 -m focusgs_warp.cli bench data --device cuda --resolution 112x200 224x400 --scenes 8 --workers 16 \
-  --warmup 3 --repeats 10 --scene-dir /tmp/focusgs_run/bench_streets --out /tmp/bench_data.json 2>&1 | grep -v -i warn | tail -5
-python3 scripts/gpu_train.py --row focusgs --out $OUT/focusgs --minutes $minutes --bf16-check trainer.max_steps=$steps \
-  > /tmp/focusgs.out 2>&1 &
-python3 scripts/gpu_train.py --row pixel_baseline --out $OUT/pixel_baseline --minutes $minutes --no-weights \
-  trainer.max_steps=$steps > /tmp/pixel.out 2>&1 &
+# Two rows trained side by side on one GPU inside one call (after `. scripts/gpu/env.sh`), then evaluated at
+# each row's last step and at the highest step both reached (scripts/equal_steps.py: rows sharing a GPU reach
+# different steps; FocusGS about a third of the pixel baseline's at the gpu scale on an H200, 2026-12-15).
+# usage: bash scripts/gpu/train_two.sh STEPS MINUTES [ROW_A ROW_B]   (ROW_A's weights come back for the demo)
+# Sends back 8 files: ROW_A/{compare.png, summary.json, weights parts x3}, ROW_B/{compare.png, summary.json},
+# equal_steps.json. `bash scripts/gpu/train_two.sh 2500 7` trains FocusGS and the pixel baseline.
+steps=${1:-2000}; minutes=${2:-7}; a=${3:-focusgs}; b=${4:-pixel_baseline}
+keep="trainer.checkpoint_every=100 trainer.keep_checkpoints=null"  # every 100 steps, for the equal-step eval
+python3 scripts/gpu_train.py --row $a --out $OUT/$a --minutes $minutes --bf16-check trainer.max_steps=$steps $keep \
+  > /tmp/$a.out 2>&1 &
+python3 scripts/gpu_train.py --row $b --out $OUT/$b --minutes $minutes --no-weights trainer.max_steps=$steps $keep \
+  > /tmp/$b.out 2>&1 &
 wait
-cp /tmp/bench_data.json $OUT/ 2>/dev/null
-tail -5 /tmp/focusgs.out /tmp/pixel.out; tail -3 /tmp/focusgs_run/*.log
+tail -n 5 /tmp/$a.out /tmp/$b.out; tail -n 3 /tmp/focusgs_run/*.log
+python3 scripts/equal_steps.py --work /tmp/focusgs_run --rows $a,$b --out $OUT/equal_steps.json 2>&1 | grep -v -i warn | tail -n 3
 python3 -c "
 import json
-for r in ('focusgs', 'pixel_baseline'):
+for r in ('$a', '$b'):
     s = json.load(open('$OUT/%s/summary.json' % r)); e = s['eval']
     print(r, 'step', s['checkpoint'], 'all', e['all']['psnr'], 'novel', e['novel']['psnr'], 'counts', e['counts'], s.get('bf16'))
 "
