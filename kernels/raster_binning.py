@@ -13,6 +13,8 @@ ellipse at the compositing cut-off (``0.5 d^T conic d <= ln(255 o)``, i.e. alpha
 rectangle of the tile's pixel centres: the exact minimum of the quadratic form over that rectangle is
 compared with the level (plus a relative margin of ``LEVEL_MARGIN`` for rounding), so a skipped tile is one
 where compositing would have skipped every pixel anyway. Images are unchanged; only the pairs drop.
+``RasterGrid.ellipse_test = 0`` turns the test off: every tile of the extent box gets the Gaussian (gsplat
+1.x), so the two can be timed against each other in one build.
 
 Parameter packs (integer only, so one struct serves both float types): ``RasterGrid`` (image and tile
 sizes) and ``RasterTiles`` (a grid plus each tile's run in the sorted pairs).
@@ -42,6 +44,7 @@ class RasterGrid:
     tiles_x: int
     tiles_per_image: int
     tile_bits: int  # slots are ``image << tile_bits | tile``
+    ellipse_test: int  # 1: a box tile needs the ellipse at the cut-off to reach it; 0: every box tile
 
 
 @wp.struct
@@ -137,7 +140,7 @@ def raster_bin_count(
     count = int(0)
     for ty in range(b[2], b[3] + 1):
         for tx in range(b[0], b[1] + 1):
-            if raster_tile_reached(m, c, level, tx, ty, grid.width, grid.height):
+            if grid.ellipse_test == 0 or raster_tile_reached(m, c, level, tx, ty, grid.width, grid.height):
                 count += 1
     counts[tid] = count
 
@@ -170,7 +173,7 @@ def raster_bin_emit(
     j = offsets[tid]
     for ty in range(b[2], b[3] + 1):
         for tx in range(b[0], b[1] + 1):
-            if not raster_tile_reached(m, c, level, tx, ty, grid.width, grid.height):
+            if grid.ellipse_test != 0 and not raster_tile_reached(m, c, level, tx, ty, grid.width, grid.height):
                 continue
             keys[j] = head | (wp.int64(ty * grid.tiles_x + tx) << wp.int64(32)) | dbits
             pair_ids[j] = pair
@@ -213,13 +216,15 @@ def bit_length(count: int) -> int:
     return max(1, (count - 1).bit_length())
 
 
-def raster_grid(*, n_images: int, n_gaussians: int, width: int, height: int) -> RasterGrid:
-    """``RasterGrid`` of ``n_images`` images of ``width x height`` px over ``n_gaussians`` Gaussians."""
+def raster_grid(*, n_images: int, n_gaussians: int, width: int, height: int,
+                ellipse_test: bool = True) -> RasterGrid:
+    """``RasterGrid`` of ``n_images`` images of ``width x height`` px over ``n_gaussians`` Gaussians;
+    ``ellipse_test=False`` bins every tile of each extent box (compositing ignores the flag)."""
     tiles_x = (width + TILE - 1) // TILE
     tiles_y = (height + TILE - 1) // TILE
     return fill_struct(RasterGrid, n_images=int(n_images), n_gaussians=int(n_gaussians), width=int(width),
                        height=int(height), tiles_x=tiles_x, tiles_per_image=tiles_x * tiles_y,
-                       tile_bits=bit_length(tiles_x * tiles_y))
+                       tile_bits=bit_length(tiles_x * tiles_y), ellipse_test=int(bool(ellipse_test)))
 
 
 def raster_tiles(grid: RasterGrid, tile_start: wp.array, tile_end: wp.array, pair_ids: wp.array) -> RasterTiles:

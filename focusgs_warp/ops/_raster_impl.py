@@ -112,14 +112,16 @@ class Binning:
     visible: torch.Tensor  # int32 [V * N]: 1 where the pair touches at least one tile of some image
 
 
-def bin_tiles(means2d, conics, opacities, extents, depths, image_view, image_range, n, width, height) -> Binning:
+def bin_tiles(means2d, conics, opacities, extents, depths, image_view, image_range, n, width, height, *,
+              ellipse_test: bool = True) -> Binning:
     """Count, emit and radix-sort the tile intersections of every image (no gradients): the tiles of each
-    pair's extent box that its ellipse at the alpha cut-off reaches (kernels/raster_binning.py)."""
+    pair's extent box that its ellipse at the alpha cut-off reaches, or with ``ellipse_test=False`` every
+    tile of the box (kernels/raster_binning.py)."""
     runtime.init()
     from focusgs_warp.kernels import raster_binning as kb
 
     n_images = image_view.shape[0]
-    grid = kb.raster_grid(n_images=n_images, n_gaussians=n, width=width, height=height)
+    grid = kb.raster_grid(n_images=n_images, n_gaussians=n, width=width, height=height, ellipse_test=ellipse_test)
     image_bits = kb.bit_length(n_images)
     if grid.tile_bits + image_bits > 31:
         raise ValueError(f"too many images x tiles for the 64-bit sort key: {n_images} images, "

@@ -16,12 +16,20 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import Enum
 
 import torch
 
 from focusgs_warp.checks import check_finite_float, check_positive_int, check_same_device, check_tensor
 
-__all__ = ["RasterOutput", "rasterize"]
+__all__ = ["RasterOutput", "TileTest", "rasterize"]
+
+
+class TileTest(str, Enum):
+    """Which tiles of a Gaussian's extent box it is binned into (``rasterize(tile_test=...)``)."""
+
+    ELLIPSE = "ellipse"  # only those its ellipse at the alpha cut-off reaches (AccuTile-style; fewer pairs)
+    BOX = "box"  # every tile of the box, as gsplat 1.x (for A/B timing; same images)
 
 
 @dataclass
@@ -66,6 +74,7 @@ def rasterize(
     eps2d: float = 0.3,
     gaussian_ranges: Sequence[tuple[int, int]] | None = None,
     check_finite: bool = True,
+    tile_test: TileTest | str = TileTest.ELLIPSE,
 ) -> RasterOutput:
     """Render N Gaussians into V views.
 
@@ -89,6 +98,11 @@ def rasterize(
             rotations with a ValueError naming the argument. With ``check_finite=False`` (the model's
             fast path, no sync) such Gaussians / views are culled instead (no contribution, zero
             gradients); opacities above 1 are used as given (alpha stays capped at 0.99).
+        tile_test: which 16x16 tiles of a Gaussian's extent box it is binned into: ``"ellipse"`` (default)
+            only those its ellipse at the alpha cut-off (alpha >= 1/255) reaches, ``"box"`` all of them
+            (gsplat 1.x), for timing the two against each other. Images, depth, alpha and gradients are
+            the same; ``"box"`` makes more intersections (``n_intersections``), and its ``radii`` stay
+            non-zero for pairs whose box meets the image though their ellipse reaches none of its tiles.
 
     Returns:
         RasterOutput.
@@ -106,6 +120,7 @@ def rasterize(
     n, v = dims["N"], dims["V"]
     ranges = _validate_ranges(gaussian_ranges, n)
     backgrounds = _backgrounds(background, v, means)
+    tile_test = _tile_test(tile_test)
 
     from focusgs_warp.ops import _raster_impl as impl
 
@@ -116,7 +131,7 @@ def rasterize(
     image_view = torch.arange(v, device=means.device, dtype=torch.int32).repeat(len(ranges))
     image_range = torch.tensor(ranges, dtype=torch.int32, device=means.device).repeat_interleave(v, dim=0)
     binning = impl.bin_tiles(means2d_flat.detach(), conics.detach(), opacities.detach(), extents, depths.detach(),
-                             image_view, image_range, n, width, height)
+                             image_view, image_range, n, width, height, ellipse_test=tile_test is TileTest.ELLIPSE)
     rgb, depth, alpha = impl.Composite.apply(means2d.reshape(v * n, 2), conics, depths, opacities, colors,
                                              backgrounds.repeat(len(ranges), 1), binning, width, height)
 
@@ -134,6 +149,13 @@ def rasterize(
         radii=torch.ceil(extents.reshape(v, n, 2)).to(torch.int32) * (binning.visible.reshape(v, n, 1)),
         n_intersections=binning.counts_per_image.reshape(lead),
     )
+
+
+def _tile_test(tile_test) -> TileTest:
+    try:
+        return TileTest(tile_test)
+    except ValueError:
+        raise ValueError(f"tile_test: expected one of {[t.value for t in TileTest]}, got {tile_test!r}") from None
 
 
 def _validate(means, quats, scales, opacities, colors, viewmats, Ks, check_finite: bool) -> dict:

@@ -1,6 +1,6 @@
 """raster_bin_count / _emit / _ranges (+ the sort) through their launchers against numpy references: the tile
 boxes by brute force over pixels, the ellipse test by its closed-form rectangle minimum, and no composited pixel
-lost (brute force over pixels)."""
+lost (brute force over pixels); with the test off (``ellipse_test=False``) every box tile."""
 
 from __future__ import annotations
 
@@ -144,13 +144,36 @@ def test_ellipse_test_keeps_every_composited_tile(device, wdev):
     assert sum(counts) < sum(box)
 
 
-def test_emit_sort_ranges_list_each_tile_by_depth(device, wdev):
+def test_box_test_counts_every_tile_of_the_box(device, wdev):
+    """ellipse_test=False: counts are the boxes' tile counts (brute force over pixels), more than the ellipse's."""
+    n = 400
+    m2, conics, opac, ext, depth = _splats(1, n, device)
+    image_view = torch.zeros(1, dtype=torch.int32, device=device)
+    image_range = torch.tensor([[0, n]], dtype=torch.int32, device=device)
+    grid = kb.raster_grid(n_images=1, n_gaussians=n, width=W, height=H, ellipse_test=False)
+    assert grid.ellipse_test == 0 and kb.raster_grid(n_images=1, n_gaussians=n, width=W, height=H).ellipse_test == 1
+    _, _, counts = _count(grid, m2, conics, opac, ext, depth, image_view, image_range, device)
+    m2n, cn, on, extn = _numpy(m2, conics, opac, ext)
+    box = [len(_box_tiles(m2n[p], extn[p])) for p in range(n)]
+    ellipse = [len(_ref_tiles(m2n[p], cn[p], on[p], extn[p])) for p in range(n)]
+    assert counts.cpu().tolist() == box
+    assert sum(box) > sum(ellipse)
+
+
+def _tiles_of(ellipse_test: bool):
+    """The reference tile set of either test: (m, c, o, e) -> {(ty, tx)}."""
+    return _ref_tiles if ellipse_test else (lambda m, c, o, e: _box_tiles(m, e))
+
+
+@pytest.mark.parametrize("ellipse_test", [True, False], ids=["ellipse", "box"])
+def test_emit_sort_ranges_list_each_tile_by_depth(device, wdev, ellipse_test):
     """After emit + sort + ranges, tile slot s lists exactly its pairs, nearest first (ties in pair order)."""
     n = 12
     m2, conics, opac, ext, depth = _splats(1, n, device)
     image_view = torch.zeros(1, dtype=torch.int32, device=device)
     image_range = torch.tensor([[0, n]], dtype=torch.int32, device=device)
-    grid = kb.raster_grid(n_images=1, n_gaussians=n, width=W, height=H)
+    grid = kb.raster_grid(n_images=1, n_gaussians=n, width=W, height=H, ellipse_test=ellipse_test)
+    tiles_of = _tiles_of(ellipse_test)
     splats, ext_wp, counts = _count(grid, m2, conics, opac, ext, depth, image_view, image_range, device)
     offsets = torch.cumsum(counts, 0, dtype=torch.int32) - counts
     n_isect = int(counts.sum())
@@ -167,7 +190,7 @@ def test_emit_sort_ranges_list_each_tile_by_depth(device, wdev):
     m2n, cn, on, extn, dn = _numpy(m2, conics, opac, ext, depth)
     for ty in range(2):
         for tx in range(3):
-            mine = [p for p in range(n) if (ty, tx) in _ref_tiles(m2n[p], cn[p], on[p], extn[p])]
+            mine = [p for p in range(n) if (ty, tx) in tiles_of(m2n[p], cn[p], on[p], extn[p])]
             expect = sorted(mine, key=lambda p: (dn[p], p))
             slot = ty * 3 + tx
             assert ids[start[slot]:end[slot]] == expect

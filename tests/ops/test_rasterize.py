@@ -189,6 +189,57 @@ def test_float64_forward_matches_float32(device):
     assert (o64.rgb.float() - o32.rgb).abs().max() < 1e-5
 
 
+def _elongated_scene(device, *, dtype=torch.float32):
+    """Needle-like Gaussians (one long axis) at random rotations over a 5 x 4 tile image: their extent
+    boxes hold many tiles that the thin ellipses never reach."""
+    scene, w, h = make_scene(30, views=2, width=72, height=60, dtype=dtype, device=device, seed=13)
+    g = torch.Generator().manual_seed(4)
+    needle = torch.tensor([3.0, 0.03, 0.03], dtype=dtype) * (torch.rand(30, 1, generator=g, dtype=dtype) + 0.5)
+    scene["scales"] = needle.to(device)
+    return scene, w, h
+
+
+def _render_and_grads(scene, w, h, cot, **kw):
+    params = {k: scene[k].clone().requires_grad_(True) for k in ARGS}
+    out = rasterize(**{**scene, **params}, width=w, height=h, **kw)
+    ((out.rgb * cot[0]).sum() + (out.depth * cot[1]).sum() + (out.alpha * cot[2]).sum()).backward()
+    return out, {k: params[k].grad for k in ARGS}
+
+
+@pytest.mark.parametrize("make", [make_scene, _elongated_scene], ids=["random", "elongated"])
+def test_box_tile_test_renders_the_same_with_more_intersections(device, make):
+    """tile_test="box" (every tile of the extent box) gives the ellipse test's rgb, depth, alpha and gradients:
+    the tiles the ellipse test drops are ones where compositing skips every pixel. It makes at least as many
+    intersections per image, and strictly more in total on needle-like rotated Gaussians."""
+    scene, w, h = make(device) if make is _elongated_scene else make(40, views=2, device=device, seed=9)
+    g = torch.Generator().manual_seed(2)
+    v = scene["viewmats"].shape[0]
+    cot = [torch.randn(v, h, w, 3, generator=g).to(device), torch.randn(v, h, w, generator=g).to(device),
+           torch.randn(v, h, w, generator=g).to(device)]
+    ell, ell_grads = _render_and_grads(scene, w, h, cot)
+    box, box_grads = _render_and_grads(scene, w, h, cot, tile_test="box")
+    assert ell.alpha.max() > 0.3, "scene should be visible"
+    for name in ("rgb", "depth", "alpha"):
+        torch.testing.assert_close(getattr(box, name), getattr(ell, name), rtol=1e-6, atol=1e-6, msg=name)
+    for k in ARGS:
+        torch.testing.assert_close(box_grads[k], ell_grads[k], rtol=1e-6, atol=1e-6, msg=k)
+    assert (box.n_intersections >= ell.n_intersections).all()
+    if make is _elongated_scene:
+        assert box.n_intersections.sum() > 1.3 * ell.n_intersections.sum(), \
+            (box.n_intersections.tolist(), ell.n_intersections.tolist())
+    assert rasterize(**scene, width=w, height=h, tile_test="ellipse").n_intersections.equal(ell.n_intersections)
+
+
+def test_box_tile_test_matches_the_reference_float64(device):
+    """The box variant also matches the brute-force reference (no binning) on the needle scene, in float64."""
+    scene, w, h = _elongated_scene(device, dtype=torch.float64)
+    out, (rgb, depth, alpha) = render_both(scene, w, h)
+    box = rasterize(**scene, width=w, height=h, tile_test="box")
+    assert (box.rgb - rgb).abs().max() < 1e-9 and (box.alpha - alpha).abs().max() < 1e-9
+    assert (box.depth - depth).abs().max() < 1e-9 * depth.abs().max()
+    assert box.n_intersections.sum() > out.n_intersections.sum()
+
+
 def test_bad_inputs_raise_clear_errors():
     """Shape, dtype, device, value and option errors name the argument."""
     scene, w, h = make_scene(5, views=1)
@@ -219,3 +270,5 @@ def test_bad_inputs_raise_clear_errors():
         rasterize(**scene, width=w, height=h, gaussian_ranges=[(0, 6)])
     with pytest.raises(ValueError, match="background: expected shape"):
         rasterize(**scene, width=w, height=h, background=torch.zeros(2, 3))
+    with pytest.raises(ValueError, match=r"tile_test: expected one of \['ellipse', 'box'\], got 'circle'"):
+        rasterize(**scene, width=w, height=h, tile_test="circle")
