@@ -14,7 +14,8 @@ as gsplat and the Inria rasterizer do).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import Enum
 
@@ -75,6 +76,7 @@ def rasterize(
     gaussian_ranges: Sequence[tuple[int, int]] | None = None,
     check_finite: bool = True,
     tile_test: TileTest | str = TileTest.ELLIPSE,
+    stage: Callable[[str], contextlib.AbstractContextManager] | None = None,
 ) -> RasterOutput:
     """Render N Gaussians into V views.
 
@@ -103,6 +105,8 @@ def rasterize(
             (gsplat 1.x), for timing the two against each other. Images, depth, alpha and gradients are
             the same; ``"box"`` makes more intersections (``n_intersections``), and its ``radii`` stay
             non-zero for pairs whose box meets the image though their ellipse reaches none of its tiles.
+        stage: an optional ``stage(name) -> context manager`` wrapped around each step of the forward
+            ("project", "bin", "composite"), e.g. the per-stage timer of ``focusgs bench raster``.
 
     Returns:
         RasterOutput.
@@ -121,19 +125,24 @@ def rasterize(
     ranges = _validate_ranges(gaussian_ranges, n)
     backgrounds = _backgrounds(background, v, means)
     tile_test = _tile_test(tile_test)
+    stage = stage or _no_stage
 
     from focusgs_warp.ops import _raster_impl as impl
 
-    means2d_flat, conics, depths, extents = impl.Project.apply(
-        means, quats, scales, opacities, viewmats, Ks, width, height, near, far, eps2d)
+    with stage("project"):
+        means2d_flat, conics, depths, extents = impl.Project.apply(
+            means, quats, scales, opacities, viewmats, Ks, width, height, near, far, eps2d)
     # [V, N, 2] is the tensor compositing consumes, so its retained .grad is the full screen-space gradient
     means2d = means2d_flat.view(v, n, 2)
     image_view = torch.arange(v, device=means.device, dtype=torch.int32).repeat(len(ranges))
     image_range = torch.tensor(ranges, dtype=torch.int32, device=means.device).repeat_interleave(v, dim=0)
-    binning = impl.bin_tiles(means2d_flat.detach(), conics.detach(), opacities.detach(), extents, depths.detach(),
-                             image_view, image_range, n, width, height, ellipse_test=tile_test is TileTest.ELLIPSE)
-    rgb, depth, alpha = impl.Composite.apply(means2d.reshape(v * n, 2), conics, depths, opacities, colors,
-                                             backgrounds.repeat(len(ranges), 1), binning, width, height)
+    with stage("bin"):
+        binning = impl.bin_tiles(means2d_flat.detach(), conics.detach(), opacities.detach(), extents,
+                                 depths.detach(), image_view, image_range, n, width, height,
+                                 ellipse_test=tile_test is TileTest.ELLIPSE)
+    with stage("composite"):
+        rgb, depth, alpha = impl.Composite.apply(means2d.reshape(v * n, 2), conics, depths, opacities, colors,
+                                                 backgrounds.repeat(len(ranges), 1), binning, width, height)
 
     lead = (len(ranges), v) if gaussian_ranges is not None else (v,)
     rgb = rgb.reshape(*lead, height, width, 3)
@@ -149,6 +158,10 @@ def rasterize(
         radii=torch.ceil(extents.reshape(v, n, 2)).to(torch.int32) * (binning.visible.reshape(v, n, 1)),
         n_intersections=binning.counts_per_image.reshape(lead),
     )
+
+
+def _no_stage(name: str):
+    return contextlib.nullcontext()
 
 
 def _tile_test(tile_test) -> TileTest:

@@ -1,5 +1,7 @@
 """Tests for focusgs_warp.ops.rasterize against the brute-force torch reference."""
 
+import contextlib
+
 import pytest
 import torch
 
@@ -238,6 +240,21 @@ def test_box_tile_test_matches_the_reference_float64(device):
     assert (box.rgb - rgb).abs().max() < 1e-9 and (box.alpha - alpha).abs().max() < 1e-9
     assert (box.depth - depth).abs().max() < 1e-9 * depth.abs().max()
     assert box.n_intersections.sum() > out.n_intersections.sum()
+
+
+def test_stage_hook_wraps_each_forward_step(device):
+    """``stage(name)`` is entered once per step, in pipeline order, and does not change the render."""
+    scene, w, h = make_scene(10, views=1, device=device)
+    seen = []
+
+    @contextlib.contextmanager
+    def stage(name):
+        seen.append(name)
+        yield
+
+    out = rasterize(**scene, width=w, height=h, stage=stage)
+    assert seen == ["project", "bin", "composite"]
+    torch.testing.assert_close(out.rgb, rasterize(**scene, width=w, height=h).rgb, rtol=0, atol=0)
 
 
 def test_bad_inputs_raise_clear_errors():
