@@ -25,13 +25,12 @@ import resource
 import statistics
 import tempfile
 import time
-from collections import defaultdict
 
 import torch
 
 from focusgs_warp import cli_types, paper
 from focusgs_warp.bench.raster import surround_viewmats
-from focusgs_warp.bench.timing import synchronize, time_median_ms
+from focusgs_warp.bench.timing import StageTimer, synchronize, time_median_ms
 from focusgs_warp.config import apply_overrides, from_dict, to_dict
 from focusgs_warp.data.sample import Sample, Views
 from focusgs_warp.model.decoder import render
@@ -85,24 +84,6 @@ def _peak_memory_mb(device) -> float:
     if torch.device(device).type == "cuda":
         return torch.cuda.max_memory_allocated(device) / 2**20
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-class StageTimer:
-    """``with timer("name"): ...`` records synchronised wall times [ms] per stage name."""
-
-    def __init__(self, device) -> None:
-        self.device, self.times = device, defaultdict(list)
-
-    @contextlib.contextmanager
-    def __call__(self, name: str):
-        synchronize(self.device)
-        start = time.perf_counter()
-        yield
-        synchronize(self.device)
-        self.times[name].append((time.perf_counter() - start) * 1e3)
-
-    def medians(self) -> dict[str, float]:
-        return {k: statistics.median(v) for k, v in self.times.items()}
 
 
 def model_config(row: str, scale: str, height: int, width: int, overrides, weights_dir: str):

@@ -7,8 +7,10 @@ synchronous. Every result row records the device name (the GPU's product name on
 
 from __future__ import annotations
 
+import contextlib
 import statistics
 import time
+from collections import defaultdict
 from collections.abc import Callable
 
 import torch
@@ -36,4 +38,23 @@ def time_median_ms(fn: Callable[[], object], *, device, warmup: int = 2, repeats
             "repeats": repeats}
 
 
-__all__ = ["synchronize", "time_median_ms"]
+class StageTimer:
+    """``with timer("name"): ...`` records synchronised wall times [ms] per stage name (a ``stage`` hook of
+    ``FocusGS.forward`` and ``rasterize``)."""
+
+    def __init__(self, device) -> None:
+        self.device, self.times = device, defaultdict(list)
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        synchronize(self.device)
+        start = time.perf_counter()
+        yield
+        synchronize(self.device)
+        self.times[name].append((time.perf_counter() - start) * 1e3)
+
+    def medians(self) -> dict[str, float]:
+        return {k: statistics.median(v) for k, v in self.times.items()}
+
+
+__all__ = ["StageTimer", "synchronize", "time_median_ms"]
