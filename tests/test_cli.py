@@ -40,13 +40,20 @@ def test_build_train_resume_eval_render_export(tmp_path):
     assert len(pngs) == 12 and os.path.isfile(tmp_path / "render" / "views.gif")
 
 
-def test_bench_raster_writes_json(tmp_path):
-    """focusgs bench raster runs a scaled-down case on CPU and writes its JSON table."""
+def test_bench_raster_writes_json(tmp_path, capsys):
+    """focusgs bench raster runs a scaled-down case on CPU and writes its JSON table: one row per tile test,
+    each with its forward stage times; the box test makes more intersections on the same scene."""
     out = str(tmp_path / "raster.json")
     assert main(["bench", "raster", "--device", "cpu", "--cases", "a", "--cpu-scale", "4000", "--repeats", "1",
-                 "--out", out]) == 0
-    rows = json.load(open(out))["rows"]
-    assert rows[0]["case"] == "a" and rows[0]["fwd_ms"] > 0 and rows[0]["scaled_down_by"] == 4000
+                 "--tile-test", "ellipse,box", "--out", out]) == 0
+    result = json.load(open(out))
+    rows = result["rows"]
+    assert result["tile_tests"] == ["ellipse", "box"] and [r["tile_test"] for r in rows] == ["ellipse", "box"]
+    assert all(r["case"] == "a" and r["fwd_ms"] > 0 and r["scaled_down_by"] == 4000 for r in rows)
+    assert all(r[f"{s}_ms"] > 0 for r in rows for s in ("project", "bin", "composite"))
+    assert rows[1]["intersections"] > rows[0]["intersections"] > 0  # the tile test reaches rasterize
+    header = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| case |"))
+    assert header.startswith("| case | tile_test |") and "| project_ms | bin_ms | composite_ms | fwd_ms |" in header
 
 
 def test_demo_reconstructs_with_the_shipped_checkpoint(tmp_path):

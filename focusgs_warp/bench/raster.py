@@ -6,7 +6,11 @@ Cases (random Gaussians in a 60 x 60 x 6 m box around a surround rig, as the GPU
   c. 1,000,000 Gaussians x 1 view at 1920x1080
 On CPU the Gaussian counts are divided by ``--cpu-scale`` (default 100) and the table says so.
 Forward = the full ``rasterize`` call (projection, binning, compositing), RGB + expected depth;
-backward = ``(rgb.sum() + expected_depth.sum()).backward()`` after an untimed forward.
+backward = ``(rgb.sum() + expected_depth.sum()).backward()`` after an untimed forward. The forward's stages
+(project; bin = all of the binning: count, scan, emit, sort, tile ranges; composite) are timed in separate
+runs with device synchronisation around each stage, so their sum need not equal fwd_ms (unsynchronised).
+``--tile-test ellipse,box`` times each case once per tile test (``rasterize(tile_test=...)``) on the same
+scene, one row each; gsplat is timed once per case, after ours, and repeated in each of its rows.
 """
 
 from __future__ import annotations
@@ -19,9 +23,9 @@ import time
 import torch
 
 from focusgs_warp import cli_types, paper
-from focusgs_warp.bench.timing import synchronize, time_median_ms
+from focusgs_warp.bench.timing import StageTimer, synchronize, time_median_ms
 from focusgs_warp.geometry import look_at_viewmat
-from focusgs_warp.ops import rasterize
+from focusgs_warp.ops import TileTest, rasterize
 from focusgs_warp.report import device_name, environment, print_table, write_json
 
 _H, _W = paper.RESOLUTION
@@ -30,6 +34,18 @@ CASES = {
     "b": dict(n=2_307_072, views=18, width=_W, height=_H),
     "c": dict(n=1_000_000, views=1, width=1920, height=1080),
 }
+STAGES = ("project", "bin", "composite")  # the stage names rasterize(stage=...) reports, in order
+
+
+def tile_tests(text: str) -> list[str]:
+    """``--tile-test``: a comma-separated list of :class:`TileTest` values, e.g. 'ellipse,box'."""
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    allowed = [t.value for t in TileTest]
+    unknown = [t for t in names if t not in allowed]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"unknown tile test(s) {unknown or [text]}; expected a comma-separated "
+                                         f"list of {', '.join(allowed)}")
+    return list(dict.fromkeys(names))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,6 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cases", default="abc", type=cli_types.letters("abc"), help="which cases to run, e.g. 'ab'")
     parser.add_argument("--cpu-scale", type=int, default=100, help="divide Gaussian counts by this on CPU")
     parser.add_argument("--repeats", type=int, default=None, help="timed runs per case (default 20 GPU, 3 CPU)")
+    parser.add_argument("--tile-test", default=["ellipse"], type=tile_tests,
+                        help="comma-separated tile tests to time side by side, e.g. 'ellipse,box' (default: ellipse)")
     parser.add_argument("--no-gsplat", action="store_true", help="skip the gsplat comparison")
     parser.add_argument("--out", default="bench_results/raster.json", help="JSON output path")
 
@@ -73,20 +91,34 @@ def random_scene(n: int, views: int, width: int, height: int, *, device, seed: i
     return scene
 
 
-def _time_ours(scene, width, height, device, repeats):
-    def fwd():
-        return rasterize(**scene, width=width, height=height, check_finite=False)
+def _time_ours(scene, width, height, device, repeats, tile_test):
+    """(forward, per-stage forward medians, backward, intersections) of ``rasterize`` with ``tile_test``."""
+    options = dict(width=width, height=height, check_finite=False, tile_test=tile_test)
+
+    def fwd(stage=None):
+        return rasterize(**scene, **options, stage=stage)
 
     params = {k: scene[k].clone().requires_grad_(True) for k in ("means", "quats", "scales", "opacities", "colors")}
 
     def bwd_setup():
-        out = rasterize(**{**scene, **params}, width=width, height=height, check_finite=False)
+        out = rasterize(**{**scene, **params}, **options)
         return out.rgb.sum() + out.expected_depth.sum()
 
     forward = time_median_ms(fwd, device=device, repeats=repeats)
+    stages = _time_stages(fwd, device, repeats)
     backward = _time_backward(bwd_setup, device, repeats)
     out = fwd()
-    return forward, backward, int(out.n_intersections.sum())
+    return forward, stages, backward, int(out.n_intersections.sum())
+
+
+def _time_stages(fwd, device, repeats, warmup=2):
+    """Median [ms] of each forward stage, from runs with a synchronising StageTimer around every stage."""
+    timer = StageTimer(device)
+    for i in range(warmup + repeats):
+        if i == warmup:
+            timer.times.clear()
+        fwd(stage=timer)
+    return timer.medians()
 
 
 def _time_backward(setup, device, repeats):
@@ -131,25 +163,31 @@ def main(args) -> int:
         scale = 1 if on_gpu else args.cpu_scale
         n = case["n"] // scale
         scene = random_scene(n, case["views"], case["width"], case["height"], device=device)
-        fwd, bwd, n_isect = _time_ours(scene, case["width"], case["height"], device, repeats)
-        row = dict(case=name, gaussians=n, views=case["views"], size=f"{case['width']}x{case['height']}",
-                   scaled_down_by=scale, intersections=n_isect, fwd_ms=fwd["median_ms"], bwd_ms=bwd["median_ms"])
+        case_rows = []
+        for tile_test in args.tile_test:
+            fwd, stages, bwd, n_isect = _time_ours(scene, case["width"], case["height"], device, repeats, tile_test)
+            case_rows.append(dict(case=name, tile_test=tile_test, gaussians=n, views=case["views"],
+                                  size=f"{case['width']}x{case['height']}", scaled_down_by=scale,
+                                  intersections=n_isect, **{f"{s}_ms": stages[s] for s in STAGES},
+                                  fwd_ms=fwd["median_ms"], bwd_ms=bwd["median_ms"]))
         if use_gsplat:
             gf, gb = _time_gsplat(scene, case["width"], case["height"], device, repeats)
-            row.update(gsplat_fwd_ms=gf["median_ms"], gsplat_bwd_ms=gb["median_ms"],
-                       fwd_ratio=fwd["median_ms"] / gf["median_ms"], bwd_ratio=bwd["median_ms"] / gb["median_ms"])
-        rows.append(row)
+            for row in case_rows:
+                row.update(gsplat_fwd_ms=gf["median_ms"], gsplat_bwd_ms=gb["median_ms"],
+                           fwd_ratio=row["fwd_ms"] / gf["median_ms"], bwd_ratio=row["bwd_ms"] / gb["median_ms"])
+        rows += case_rows
         del scene
         if on_gpu:
             torch.cuda.empty_cache()
-    print(f"focusgs bench raster on {device_name(device)}; medians of {repeats} runs"
-          + ("" if on_gpu else f"; CPU: Gaussian counts divided by {args.cpu_scale}"))
-    cols = ["case", "gaussians", "views", "size", "intersections", "fwd_ms", "bwd_ms"]
+    print(f"focusgs bench raster on {device_name(device)}; medians of {repeats} runs; forward stages "
+          f"synchronised separately" + ("" if on_gpu else f"; CPU: Gaussian counts divided by {args.cpu_scale}"))
+    cols = ["case", "tile_test", "gaussians", "views", "size", "intersections", *[f"{s}_ms" for s in STAGES],
+            "fwd_ms", "bwd_ms"]
     if use_gsplat:
         cols += ["gsplat_fwd_ms", "gsplat_bwd_ms", "fwd_ratio", "bwd_ratio"]
     print_table(rows, cols)
     write_json(args.out, {"benchmark": "raster", "device": device_name(device), "environment": environment(),
-                          "rows": rows})
+                          "tile_tests": args.tile_test, "rows": rows})
     return 0
 
 
