@@ -212,7 +212,8 @@ def _render_and_grads(scene, w, h, cot, **kw):
 def test_box_tile_test_renders_the_same_with_more_intersections(device, make):
     """tile_test="box" (every tile of the extent box) gives the ellipse test's rgb, depth, alpha and gradients:
     the tiles the ellipse test drops are ones where compositing skips every pixel. It makes at least as many
-    intersections per image, and strictly more in total on needle-like rotated Gaussians."""
+    intersections per image, and strictly more in total on needle-like rotated Gaussians. Exact on CPU; on
+    CUDA the gradients' float atomics run in another order, so they get a tolerance of their own scale."""
     scene, w, h = make(device) if make is _elongated_scene else make(40, views=2, device=device, seed=9)
     g = torch.Generator().manual_seed(2)
     v = scene["viewmats"].shape[0]
@@ -221,10 +222,13 @@ def test_box_tile_test_renders_the_same_with_more_intersections(device, make):
     ell, ell_grads = _render_and_grads(scene, w, h, cot)
     box, box_grads = _render_and_grads(scene, w, h, cot, tile_test="box")
     assert ell.alpha.max() > 0.3, "scene should be visible"
+    exact = device.type == "cpu"
     for name in ("rgb", "depth", "alpha"):
-        torch.testing.assert_close(getattr(box, name), getattr(ell, name), rtol=1e-6, atol=1e-6, msg=name)
+        tol = 0.0 if exact else 1e-6
+        torch.testing.assert_close(getattr(box, name), getattr(ell, name), rtol=tol, atol=tol, msg=name)
     for k in ARGS:
-        torch.testing.assert_close(box_grads[k], ell_grads[k], rtol=1e-6, atol=1e-6, msg=k)
+        tol = 0.0 if exact else 1e-5 * float(ell_grads[k].abs().max())
+        torch.testing.assert_close(box_grads[k], ell_grads[k], rtol=0.0 if exact else 1e-5, atol=tol, msg=k)
     assert (box.n_intersections >= ell.n_intersections).all()
     if make is _elongated_scene:
         assert box.n_intersections.sum() > 1.3 * ell.n_intersections.sum(), \
