@@ -6,6 +6,7 @@ tensors' device inside :func:`focusgs_warp.runtime.stream_scope`, and returns a 
 """
 
 from focusgs_warp.ops.ambiguity import AmbiguityMask, ambiguity_mask, dilate_mask
+from focusgs_warp.ops.deformable_sampling import sample_multiview_warp
 from focusgs_warp.ops.lifting import RaySegments, lift_segments
 from focusgs_warp.ops.rasterize import RasterOutput, rasterize
 from focusgs_warp.ops.sampling import QuerySamples, sample_queries
@@ -13,6 +14,6 @@ from focusgs_warp.ops.sparse_conv import SparseConv3d, VoxelGeometry, build_voxe
 
 __all__ = [
     "AmbiguityMask", "QuerySamples", "RasterOutput", "RaySegments", "SparseConv3d", "VoxelGeometry",
-    "ambiguity_mask", "build_voxel_geometry", "dilate_mask", "lift_segments", "rasterize", "sample_queries",
-    "sparse_conv3d",
+    "ambiguity_mask", "build_voxel_geometry", "dilate_mask", "lift_segments", "rasterize", "sample_multiview_warp",
+    "sample_queries", "sparse_conv3d",
 ]
