@@ -11,7 +11,9 @@ runs jointly over V x L x P per group; queries whose points all miss get weight 
 backward). Features are read with ``F.grid_sample(bilinear, zeros, align_corners=False)`` at
 ``2 uv / (W, H) - 1``: with pixel centres at +0.5 this maps image pixel centres exactly onto feature
 map cell centres at any stride. The weighted sum over V, L, P goes through an output Linear and a
-residual ("add") or a concatenation ("cat").
+residual ("add") or a concatenation ("cat"). ``sampler`` picks how that sum is read: :func:`sample_multiview`
+(torch, per-view ``grid_sample``) or :func:`focusgs_warp.ops.deformable_sampling.sample_multiview_warp` (fused
+Warp kernels, no host sync); both give the same values and gradients upstream of the softmax.
 
 :class:`MultiViewAggregation` is the part after the key points (projection, weights, sampling, output
 projection); the volume branch reuses it with pillar key points. Shapes: ``Q`` queries, ``V`` views,
@@ -31,6 +33,7 @@ from focusgs_warp import paper
 from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
 from focusgs_warp.config import check_fields
 from focusgs_warp.geometry import project_points
+from focusgs_warp.ops.deformable_sampling import sample_multiview_warp
 
 CAMERA_DESCRIPTOR_DIMS = 16  # [R | t] rows (12) + fx/W, fy/H, cx/W, cy/H (4)
 
@@ -40,6 +43,13 @@ class ResidualMode(str, Enum):
 
     ADD = "add"  # output = proj(aggregated) + feature, [Q, C]
     CAT = "cat"  # output = cat(proj(aggregated), feature), [Q, 2C] (GaussianFormer default)
+
+
+class Sampler(str, Enum):
+    """Who reads the weighted bilinear samples (same values, and the same gradients upstream of the softmax)."""
+
+    TORCH = "torch"  # sample_multiview: grid_sample + index_add per level and view, 2 host syncs per call
+    WARP = "warp"  # sample_multiview_warp: one fused Warp launch forward, two backward, no host sync
 
 
 @dataclass(frozen=True)
@@ -72,6 +82,8 @@ class MultiViewDeformableAttentionConfig:
     """Channels of the given feature maps when they differ from ``embed_dims`` (adds a 1x1 projection)."""
     depth_eps: float = 1e-5
     """Key points with camera z <= depth_eps [m] are behind the camera and masked."""
+    sampler: Sampler = Sampler.TORCH
+    """"torch" (:func:`sample_multiview`) or "warp" (fused kernels, :func:`sample_multiview_warp`)."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -178,9 +190,11 @@ def sample_multiview(feature_maps, uvn: torch.Tensor, weights: torch.Tensor) -> 
     Only the (query, view) pairs with a non-zero weight are read: a query near an occlusion boundary sees
     1-2 of the 6 surround views, so reading every view (and permuting a [V, C, Q, P] tensor for one
     einsum, as an earlier version did) did ~3x the work and memory. Skipping exactly-zero weights changes
-    no value; the gradient with respect to such a weight itself is left 0 (it is not read), which changes
+    no value; the gradient with respect to a zero weight is left 0 when its whole (query, view) pair is 0
+    (it is not read; a zero weight in a pair with a non-zero one is read and gets its gradient), which changes
     nothing upstream of :func:`masked_joint_softmax`, whose gradient at a zero weight is w (g - sum w g) = 0.
-    Costs two host syncs.
+    Costs two host syncs. The fused twin is
+    :func:`focusgs_warp.ops.deformable_sampling.sample_multiview_warp` (config ``sampler: warp``).
     """
     Q, V, L, P, G = weights.shape
     C = feature_maps[0].shape[1]
@@ -271,7 +285,8 @@ class MultiViewAggregation(nn.Module):
             full = full & (torch.rand_like(logits) >= cfg.attn_drop)
         weights = masked_joint_softmax(logits, full)
         maps = feature_maps if self.value_proj is None else [self.value_proj(m) for m in feature_maps]
-        return self.proj_drop(self.output_proj(sample_multiview(maps, uvn, weights.to(maps[0].dtype))))
+        sample = sample_multiview_warp if cfg.sampler is Sampler.WARP else sample_multiview
+        return self.proj_drop(self.output_proj(sample(maps, uvn, weights.to(maps[0].dtype))))
 
 
 def check_cameras(feature_maps, Ks, viewmats, image_size, *, num_levels: int, channels: int, dims: dict):

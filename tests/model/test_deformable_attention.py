@@ -8,6 +8,7 @@ from focusgs_warp.geometry import look_at_viewmat
 from focusgs_warp.model.deformable_attention import (
     MultiViewDeformableAttention,
     MultiViewDeformableAttentionConfig,
+    Sampler,
     masked_joint_softmax,
     project_to_unit,
     sample_multiview,
@@ -184,7 +185,7 @@ def test_attn_drop_only_in_training():
 @pytest.mark.parametrize(
     "kwargs,field",
     [({"num_groups": 3}, "num_groups"), ({"residual": "mul"}, "residual"), ({"attn_drop": 1.0}, "attn_drop"),
-     ({"num_learnable": -1}, "num_learnable"), ({"depth_eps": 0.0}, "depth_eps")],
+     ({"num_learnable": -1}, "num_learnable"), ({"depth_eps": 0.0}, "depth_eps"), ({"sampler": "cuda"}, "sampler")],
 )
 def test_bad_config_names_field(kwargs, field):
     """Invalid config values raise an error naming the field."""
@@ -262,3 +263,43 @@ def test_sample_multiview_equals_the_dense_read_values_and_gradients(device):
     outs = [f(maps, uvn, masked_joint_softmax(logits, mask)) for f in (sample_multiview, dense)]
     ga, gb = (torch.autograd.grad((o * cot).sum(), logits)[0] for o in outs)
     torch.testing.assert_close(ga, gb)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-5), (torch.float64, 1e-11)])
+@pytest.mark.parametrize("residual,levels", [("add", 2), ("cat", 1)])
+def test_warp_sampler_equals_torch_sampler(device, dtype, tol, residual, levels):
+    """sampler=warp gives sampler=torch's output and input / parameter gradients (partial masking, a far query)."""
+    kw = dict(embed_dims=8, num_groups=2, num_levels=levels, num_learnable=2, learnable_scale=3.0, residual=residual)
+    m_torch = _module(MultiViewDeformableAttentionConfig(**kw), dtype, device)
+    m_warp = MultiViewDeformableAttention(MultiViewDeformableAttentionConfig(**kw, sampler="warp")).to(device, dtype)
+    m_warp.load_state_dict(m_torch.state_dict())
+    assert m_warp.config.sampler is Sampler.WARP and m_torch.config.sampler is Sampler.TORCH
+    Ks, vm = _cameras(dtype, device)
+    feats, means, scales, quats = _queries(6, 8, dtype, device, far=1)
+    maps = [torch.randn(3, 8, h, w, dtype=dtype, device=device) for h, w in ((6, 8), (3, 4))[:levels]]
+    pos = torch.randn(6, 8, dtype=dtype, device=device)
+    cot = torch.randn(6, m_torch.config.out_dims, dtype=dtype, device=device)
+    results = []
+    for m in (m_torch, m_warp):
+        inputs = [t.detach().clone().requires_grad_(True) for t in (feats, means, scales, quats, *maps)]
+        out = m(*inputs[:4], inputs[4:], Ks, vm, image_size=IMAGE, pos_embed=pos)
+        results.append((out, torch.autograd.grad(out, inputs + list(m.parameters()), cot)))
+    (a, ga), (b, gb) = results
+    torch.testing.assert_close(b, a, atol=tol, rtol=tol)
+    names = ["features", "means", "scales", "quats"] + [f"map{i}" for i in range(levels)]
+    names += [n for n, _ in m_torch.named_parameters()]
+    for name, x, y in zip(names, ga, gb):
+        torch.testing.assert_close(y, x, atol=tol, rtol=tol, msg=name)
+    assert ga[names.index("aggregation.weights_fc.weight")].abs().max() > 0  # the weights' gradient is exercised
+
+
+def test_sampler_is_set_from_a_preset_override():
+    """``model.completion.attention.sampler=warp`` reaches every completion block through the config machinery."""
+    from focusgs_warp.config import ConfigError
+    from focusgs_warp.presets import run_preset
+
+    cfg = run_preset("focusgs", "tiny", ["model.completion.attention.sampler=warp"])
+    assert cfg.model.completion.attention.sampler is Sampler.WARP
+    assert run_preset("focusgs", "tiny").model.completion.attention.sampler is Sampler.TORCH
+    with pytest.raises(ConfigError, match="model.completion.attention.sampler"):
+        run_preset("focusgs", "tiny", ["model.completion.attention.sampler=triton"])
