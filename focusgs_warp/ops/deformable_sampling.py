@@ -5,11 +5,11 @@ dtype of :func:`focusgs_warp.model.deformable_attention.sample_multiview` (the t
 
     out[q, c] = sum_v sum_l sum_p weights[q, v, l, p, g(c)] * grid_sample(feature_maps[l][v], 2 uvn[v, q, p] - 1)[c]
 
-with ``g(c) = c // (C // G)``, bilinear, zero padding, align_corners=False (kernel maths in
-``focusgs_warp.kernels.deformable_sampling``). It is one forward launch and two backward launches for all views,
-levels and points, instead of the twin's loop over levels and views, and it never waits on the device: the twin
-groups the (query, view) pairs with non-zero weight on the host (two syncs), this op skips zero weights inside
-the kernel.
+with ``g(c) = c // (C // G)``, bilinear, zero padding, align_corners=False (kernel maths and thread layouts, per
+(query, channel) on CUDA and per query on the CPU, in ``focusgs_warp.kernels.deformable_sampling``). It is one
+forward launch and two backward launches for all views, levels and points, instead of the twin's loop over levels
+and views, and it never waits on the device: the twin groups the (query, view) pairs with non-zero weight on the
+host (two syncs), this op skips zero weights inside the kernel.
 
 Gradients: as the twin's for the feature maps and ``uvn`` (grid_sample's, through the clamp of the grid to
 [-2, 2]); for ``weights`` the dot of the sampled group channels with the output gradient, and exactly 0 for a
@@ -47,8 +47,9 @@ def _channels_last(feature_maps: Sequence[torch.Tensor], dtype: torch.dtype) -> 
     transpose together) per level, none for a single map that is already channels-last in ``dtype``."""
     V, C = feature_maps[0].shape[:2]
     first = feature_maps[0].detach().permute(0, 2, 3, 1)
-    if len(feature_maps) == 1 and first.dtype == dtype and first.is_contiguous():
-        return first.reshape(V, -1, C)
+    if len(feature_maps) == 1:  # (a same-dtype .to() returns the permuted view itself: .contiguous() copies it)
+        same = first.dtype == dtype
+        return (first if same else first.to(dtype, memory_format=torch.contiguous_format)).contiguous().reshape(V, -1, C)
     total = sum(f.shape[2] * f.shape[3] for f in feature_maps)
     buf = torch.empty(V, total, C, dtype=dtype, device=first.device)
     start = 0
@@ -75,9 +76,10 @@ class _SampleMultiview(torch.autograd.Function):
         weights_k = weights.detach().to(dtype).contiguous()
         levels = kd.deformable_levels([f.shape[2:] for f in feature_maps])
         out = feats.new_empty(Q, C)
+        fwd = kd.deformable_sample_fwd_rows_launch if out.device.type == "cpu" else kd.deformable_sample_fwd_launch
         with stream_scope(out.device):
-            kd.deformable_sample_fwd_launch(wp_view(feats), wp_view(uvn_k, _vec2(dtype)),
-                                            wp_view(weights_k.view(Q, V, L * P, G)), levels, wp_view(out))
+            fwd(wp_view(feats), wp_view(uvn_k, _vec2(dtype)), wp_view(weights_k.view(Q, V, L * P, G)), levels,
+                wp_view(out))
         ctx.save_for_backward(feats, uvn_k, weights_k)
         ctx.levels = levels
         ctx.map_shapes = [tuple(f.shape[2:]) for f in feature_maps]
@@ -100,8 +102,9 @@ class _SampleMultiview(torch.autograd.Function):
         with stream_scope(feats.device):
             if any(ctx.needs_input_grad[2:]):
                 adj_feats = torch.zeros(feats.shape, dtype=feats.dtype, device=feats.device)  # contiguous: written
-                kd.deformable_sample_bwd_features_launch(wp_view(uvn_k, vec2), w4, ctx.levels, wp_view(adj_out),
-                                                         wp_view(adj_feats))
+                bwd = (kd.deformable_sample_bwd_features_rows_launch if feats.device.type == "cpu"
+                       else kd.deformable_sample_bwd_features_launch)
+                bwd(wp_view(uvn_k, vec2), w4, ctx.levels, wp_view(adj_out), wp_view(adj_feats))
                 start = 0
                 for i, (h, w) in enumerate(ctx.map_shapes):
                     if ctx.needs_input_grad[2 + i]:  # a channels-last view: no copy unless the dtype changes

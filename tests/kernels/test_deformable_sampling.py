@@ -63,42 +63,48 @@ def _tol(dtype):
     return dict(rtol=1e-5, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-11, atol=1e-11)
 
 
+FWD = [kd.deformable_sample_fwd_launch, kd.deformable_sample_fwd_rows_launch]  # per (q, c) and per q: equal
+BWD_FEATURES = [kd.deformable_sample_bwd_features_launch, kd.deformable_sample_bwd_features_rows_launch]
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_fwd_is_the_weighted_bilinear_sum(device, wdev, dtype):
+@pytest.mark.parametrize("launch", FWD, ids=["per_channel", "rows"])
+def test_fwd_is_the_weighted_bilinear_sum(device, wdev, dtype, launch):
     maps, uvn, weights = _case()
     _, (feats, uv, w4), levels = _arrays(maps, uvn, weights, dtype, device)
-    out = torch.empty(Q, C, dtype=dtype, device=device)
-    kd.deformable_sample_fwd_launch(feats, uv, w4, levels, wp_view(out))
+    out = torch.full((Q, C), float("nan"), dtype=dtype, device=device)  # every element written
+    launch(feats, uv, w4, levels, wp_view(out))
     torch.testing.assert_close(out.cpu().double(), torch.from_numpy(_np_forward(maps, uvn, weights)), **_tol(dtype))
 
 
-def test_fwd_reads_the_pixel_at_its_centre(device, wdev):
+@pytest.mark.parametrize("launch", FWD, ids=["per_channel", "rows"])
+def test_fwd_reads_the_pixel_at_its_centre(device, wdev, launch):
     """uvn = (x + 0.5) / W reads pixel x exactly; u = 0 (the left edge) reads half of column 0."""
     fmap = np.arange(20, dtype=np.float64).reshape(1, 1, 4, 5)
     uvn = np.array([[[[2.5 / 5, 1.5 / 4], [0.0, 1.5 / 4]]]])  # [V=1, Q=1, P=2, 2]
     weights = np.array([1.0, 0.0])[None, None, None, :, None]  # second point has weight 0
     feats = torch.from_numpy(fmap.transpose(0, 2, 3, 1).reshape(1, 20, 1).copy()).to(device)
     out = torch.empty(1, 1, dtype=torch.float64, device=device)
-    kd.deformable_sample_fwd_launch(wp_view(feats), wp_view(torch.from_numpy(uvn).to(device), wp.vec2d),
-                                    wp_view(torch.from_numpy(weights.reshape(1, 1, 2, 1)).to(device)),
-                                    kd.deformable_levels([(4, 5)]), wp_view(out))
+    launch(wp_view(feats), wp_view(torch.from_numpy(uvn).to(device), wp.vec2d),
+           wp_view(torch.from_numpy(weights.reshape(1, 1, 2, 1)).to(device)), kd.deformable_levels([(4, 5)]),
+           wp_view(out))
     assert out.item() == 7.0  # row 1, column 2
     weights[..., 1, :] = 1.0
-    kd.deformable_sample_fwd_launch(wp_view(feats), wp_view(torch.from_numpy(uvn).to(device), wp.vec2d),
-                                    wp_view(torch.from_numpy(weights.reshape(1, 1, 2, 1)).to(device)),
-                                    kd.deformable_levels([(4, 5)]), wp_view(out))
+    launch(wp_view(feats), wp_view(torch.from_numpy(uvn).to(device), wp.vec2d),
+           wp_view(torch.from_numpy(weights.reshape(1, 1, 2, 1)).to(device)), kd.deformable_levels([(4, 5)]),
+           wp_view(out))
     assert out.item() == 7.0 + 0.5 * 5.0  # left edge of row 1: half of pixel (0, 1), half zero padding
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_feature_gradient_is_the_transposed_read(device, wdev, dtype):
+@pytest.mark.parametrize("launch", BWD_FEATURES, ids=["per_channel", "rows"])
+def test_feature_gradient_is_the_transposed_read(device, wdev, dtype, launch):
     """out is linear in the maps: adj_feats = J^T adj_out, J from reading unit maps one pixel at a time."""
     maps, uvn, weights = _case(1)
     adj_out = np.random.default_rng(2).standard_normal((Q, C))
     _, (_, uv, w4), levels = _arrays(maps, uvn, weights, dtype, device)
     adj_feats = torch.zeros(V, sum(h * w for h, w in SIZES), C, dtype=dtype, device=device)
-    kd.deformable_sample_bwd_features_launch(uv, w4, levels, wp_view(torch.from_numpy(adj_out).to(device, dtype)),
-                                             wp_view(adj_feats))
+    launch(uv, w4, levels, wp_view(torch.from_numpy(adj_out).to(device, dtype)), wp_view(adj_feats))
     expect = np.zeros(adj_feats.shape)
     start = 0
     for l, (h, w) in enumerate(SIZES):
@@ -152,8 +158,9 @@ def test_empty_launches_are_skipped(device, wdev):
     w4 = torch.zeros(0, V, P, G, device=device)
     out = torch.zeros(0, C, device=device)
     levels = kd.deformable_levels([(4, 5)])
-    kd.deformable_sample_fwd_launch(wp_view(feats), wp_view(uvn, wp.vec2), wp_view(w4), levels, wp_view(out))
-    kd.deformable_sample_bwd_features_launch(wp_view(uvn, wp.vec2), wp_view(w4), levels, wp_view(out), wp_view(feats))
+    for fwd, bwd in zip(FWD, BWD_FEATURES):
+        fwd(wp_view(feats), wp_view(uvn, wp.vec2), wp_view(w4), levels, wp_view(out))
+        bwd(wp_view(uvn, wp.vec2), wp_view(w4), levels, wp_view(out), wp_view(feats))
     kd.deformable_sample_bwd_points_launch(wp_view(feats), wp_view(uvn, wp.vec2), wp_view(w4), levels, wp_view(out),
                                            wp_view(w4), wp_view(uvn, wp.vec2))
     assert not feats.any()
@@ -171,11 +178,13 @@ def test_nan_coordinate_reads_nothing(device, wdev):
     maps, uvn, weights = _case(5)
     uvn[0, 1, 2] = [np.nan, 0.5]
     (_, t_uvn, t_w), (feats, uv, w4), levels = _arrays(maps, uvn, weights, torch.float32, device)
-    out = torch.empty(Q, C, device=device)
-    kd.deformable_sample_fwd_launch(feats, uv, w4, levels, wp_view(out))
+    outs = [torch.empty(Q, C, device=device) for _ in FWD]
+    for launch, out in zip(FWD, outs):
+        launch(feats, uv, w4, levels, wp_view(out))
     uvn[0, 1, 2] = [5.0, 0.5]  # the same point far outside: the expected value
     expect = torch.from_numpy(_np_forward(maps, uvn, weights))
-    torch.testing.assert_close(out.cpu().double(), expect, **_tol(torch.float32))
+    for out in outs:
+        torch.testing.assert_close(out.cpu().double(), expect, **_tol(torch.float32))
     adj_w, adj_uvn = torch.empty_like(t_w), torch.empty_like(t_uvn)
     kd.deformable_sample_bwd_points_launch(feats, uv, w4, levels, wp_view(torch.ones(Q, C, device=device)),
                                            wp_view(adj_w.reshape(Q, V, L * P, G)), wp_view(adj_uvn, wp.vec2))
