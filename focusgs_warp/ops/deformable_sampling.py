@@ -48,8 +48,8 @@ def _channels_last(feature_maps: Sequence[torch.Tensor], dtype: torch.dtype) -> 
     V, C = feature_maps[0].shape[:2]
     first = feature_maps[0].detach().permute(0, 2, 3, 1)
     if len(feature_maps) == 1:  # (a same-dtype .to() returns the permuted view itself: .contiguous() copies it)
-        same = first.dtype == dtype
-        return (first if same else first.to(dtype, memory_format=torch.contiguous_format)).contiguous().reshape(V, -1, C)
+        cast = first if first.dtype == dtype else first.to(dtype, memory_format=torch.contiguous_format)
+        return cast.contiguous().reshape(V, -1, C)
     total = sum(f.shape[2] * f.shape[3] for f in feature_maps)
     buf = torch.empty(V, total, C, dtype=dtype, device=first.device)
     start = 0
@@ -69,7 +69,7 @@ class _SampleMultiview(torch.autograd.Function):
 
         Q, V, L, P, G = weights.shape
         C = feature_maps[0].shape[1]
-        f64 = torch.float64 in (uvn.dtype, weights.dtype, feature_maps[0].dtype)
+        f64 = any(t.dtype == torch.float64 for t in (uvn, weights, *feature_maps))
         dtype = torch.float64 if f64 else torch.float32
         feats = _channels_last(feature_maps, dtype)
         uvn_k = uvn.detach().to(dtype).contiguous()
