@@ -119,8 +119,9 @@ def main():
                             times[(name, "completion", "wall")].append(timer.times["completion"][0])
                             times[(name, "completion", "cpu")].append(timer.cpu_times["completion"])
     print(f"FocusGS {a.scale} preset at {h}x{w} on {device_name(a.device)} ({torch.get_num_threads()} torch threads), "
-          f"interleaved, medians of {a.repeats}; os.getloadavg() at the end {os.getloadavg()[0]:.1f}")
-    print("| variant | clock | completion stage (inference) ms | reconstruction fwd ms | fwd+bwd ms |\n|---|---|---|---|---|")
+          f"interleaved, medians of {a.repeats}; load average at the end {os.getloadavg()[0]:.1f}")
+    print("| variant | clock | completion stage (inference) ms | reconstruction fwd ms | fwd+bwd ms |")
+    print("|---|---|---|---|---|")
     for clock in ("wall", "cpu"):
         base = {m: statistics.median(times[(names[0], m, clock)]) for m in cols}
         for name in names:

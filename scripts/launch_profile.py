@@ -155,7 +155,8 @@ def main(argv=None) -> int:
             r = profile_row(row, args.scale, height, width, weights_dir, args.overrides)
             results.append(r)
             extra = f", overrides {args.overrides}" if args.overrides else ""
-            print(f"\n{row} at the {args.scale} scale, {height}x{width}{extra} (torch operators / Warp launches / syncs)")
+            print(f"\n{row} at the {args.scale} scale, {height}x{width}{extra} "
+                  "(torch operators / Warp launches / syncs)")
             print("| part | torch ops | warp launches | syncs | sync operators |\n|---|---|---|---|---|")
             for part in ("inference", "train_sample"):
                 for stage, c in r[part].items():
