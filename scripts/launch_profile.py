@@ -1,6 +1,7 @@
 """How many device operations a reconstruction and a training step issue, per stage (runs on CPU).
 
     python scripts/launch_profile.py [--rows pixel_baseline,focusgs] [--scale gpu] [--resolution 112x200]
+        [--set completion.attention.sampler=warp]
 
 A GPU runs a small model like the `gpu` scale's at 112x200 only as fast as the host can issue its kernels: each
 torch operator and each Warp launch costs several microseconds of host time, and every host-device sync
@@ -99,9 +100,9 @@ def counter_enter(counter: Counter, outer: list, name: str) -> None:
     counter.stage = f"{counter.stage}/{name}"
 
 
-def profile_row(row: str, scale: str, height: int, width: int, weights_dir: str) -> dict:
+def profile_row(row: str, scale: str, height: int, width: int, weights_dir: str, overrides=()) -> dict:
     torch.manual_seed(0)
-    model = FocusGS(model_config(row, scale, height, width, [], weights_dir)).eval()
+    model = FocusGS(model_config(row, scale, height, width, list(overrides), weights_dir)).eval()
     sample = synthetic_sample(height, width, device="cpu")
     objective = Objective(FocusGSLoss(LossConfig(lambda_lpips=0.0, lambda_comp_lpips=0.0)))
     with torch.no_grad():  # warm-up: Warp compiles, lazy buffers
@@ -133,7 +134,8 @@ def profile_row(row: str, scale: str, height: int, width: int, weights_dir: str)
                          sync_ops=dict(counter.sync_names[k])) for k in list(counter.ops)}
     finally:
         wp.launch = launch
-    return dict(row=row, scale=scale, resolution=[height, width], inference=inference, train_sample=train)
+    return dict(row=row, scale=scale, resolution=[height, width], overrides=list(overrides), inference=inference,
+                train_sample=train)
 
 
 def main(argv=None) -> int:
@@ -141,6 +143,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rows", default="pixel_baseline,focusgs")
     ap.add_argument("--scale", default="gpu")
     ap.add_argument("--resolution", default="112x200", help="HxW")
+    ap.add_argument("--set", dest="overrides", action="append", default=[],
+                    help="model config override KEY=VALUE below model (repeatable), as focusgs bench model --set")
     ap.add_argument("--out", help="JSON output path")
     args = ap.parse_args(argv)
     height, width = (int(v) for v in args.resolution.split("x"))
@@ -148,9 +152,11 @@ def main(argv=None) -> int:
     results = []
     with tempfile.TemporaryDirectory() as weights_dir:
         for row in args.rows.split(","):
-            r = profile_row(row, args.scale, height, width, weights_dir)
+            r = profile_row(row, args.scale, height, width, weights_dir, args.overrides)
             results.append(r)
-            print(f"\n{row} at the {args.scale} scale, {height}x{width} (torch operators / Warp launches / syncs)")
+            extra = f", overrides {args.overrides}" if args.overrides else ""
+            print(f"\n{row} at the {args.scale} scale, {height}x{width}{extra} "
+                  "(torch operators / Warp launches / syncs)")
             print("| part | torch ops | warp launches | syncs | sync operators |\n|---|---|---|---|---|")
             for part in ("inference", "train_sample"):
                 for stage, c in r[part].items():
