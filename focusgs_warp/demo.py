@@ -96,5 +96,5 @@ def _print_metrics(row: dict) -> None:
         m = row[name]
         print(f"| {name} | {fmt(m['psnr'], 2)} | {fmt(m['ssim'], 3)} | {fmt(m['pcc'], 3)} |")
     c, t = row["counts"], row["latency_ms"]
-    print(f"Gaussians: base {c['base']}, completion {c['completion']}, total {c['total']}; "
+    print(f"Gaussians: base {c['base']}, completion {c['completion']}, volume {c['volume']}, total {c['total']}; "
           f"reconstruction {t['reconstruction']:.0f} ms, render {t['render_per_view']:.1f} ms/view")
