@@ -124,10 +124,6 @@ class Reconstruction:
                 "total": self.base.count + n(self.completion) + n(self.volume)}
 
 
-def _no_stage(name: str):
-    return contextlib.nullcontext()
-
-
 class FocusGS(nn.Module):
     """FocusGS and the comparison rows (see the module docstring)."""
 
@@ -151,7 +147,7 @@ class FocusGS(nn.Module):
         ``stage``: an optional ``stage(name) -> context manager`` wrapped around each part ("backbone",
         "pixel", "queries", "completion", "volume"), e.g. the per-stage timer of ``focusgs bench model``.
         """
-        stage = stage or _no_stage
+        stage = stage or contextlib.nullcontext  # nullcontext(name): a no-op stage
         views = sample.inputs
         H, W = views.height, views.width
         with stage("backbone"):

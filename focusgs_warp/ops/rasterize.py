@@ -125,7 +125,7 @@ def rasterize(
     ranges = _validate_ranges(gaussian_ranges, n)
     backgrounds = _backgrounds(background, v, means)
     tile_test = _tile_test(tile_test)
-    stage = stage or _no_stage
+    stage = stage or contextlib.nullcontext  # nullcontext(name): a no-op stage
 
     from focusgs_warp.ops import _raster_impl as impl
 
@@ -158,10 +158,6 @@ def rasterize(
         radii=torch.ceil(extents.reshape(v, n, 2)).to(torch.int32) * (binning.visible.reshape(v, n, 1)),
         n_intersections=binning.counts_per_image.reshape(lead),
     )
-
-
-def _no_stage(name: str):
-    return contextlib.nullcontext()
 
 
 def _tile_test(tile_test) -> TileTest:
