@@ -31,13 +31,19 @@ def size_hw(text: str) -> tuple[int, int]:
     return h, w
 
 
+def names_in(text: str, allowed, what: str) -> list[str]:
+    """The comma-separated names of ``text``, each one of ``allowed`` (``what``: "row", "tile test", ...)."""
+    names = [r.strip() for r in text.split(",") if r.strip()]
+    unknown = [r for r in names if r not in allowed]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"unknown {what}(s) {unknown or [text]}; expected a comma-separated list of "
+                                         f"{', '.join(allowed)}")
+    return names
+
+
 def rows(text: str) -> str:
     """Comma-separated table rows of :data:`focusgs_warp.configs.ROWS` (returned unchanged)."""
-    names = [r.strip() for r in text.split(",") if r.strip()]
-    unknown = [r for r in names if r not in ROWS]
-    if not names or unknown:
-        raise argparse.ArgumentTypeError(f"unknown row(s) {unknown or [text]}; expected a comma-separated list of "
-                                         f"{', '.join(ROWS)}")
+    names_in(text, ROWS, "row")
     return text
 
 
@@ -51,4 +57,4 @@ def letters(choices: str):
     return parse
 
 
-__all__ = ["count", "letters", "rows", "size_hw"]
+__all__ = ["count", "letters", "names_in", "rows", "size_hw"]

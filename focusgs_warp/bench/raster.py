@@ -39,13 +39,7 @@ STAGES = ("project", "bin", "composite")  # the stage names rasterize(stage=...)
 
 def tile_tests(text: str) -> list[str]:
     """``--tile-test``: a comma-separated list of :class:`TileTest` values, e.g. 'ellipse,box'."""
-    names = [t.strip() for t in text.split(",") if t.strip()]
-    allowed = [t.value for t in TileTest]
-    unknown = [t for t in names if t not in allowed]
-    if not names or unknown:
-        raise argparse.ArgumentTypeError(f"unknown tile test(s) {unknown or [text]}; expected a comma-separated "
-                                         f"list of {', '.join(allowed)}")
-    return list(dict.fromkeys(names))
+    return list(dict.fromkeys(cli_types.names_in(text, [t.value for t in TileTest], "tile test")))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -114,10 +108,7 @@ def _time_ours(scene, width, height, device, repeats, tile_test):
 def _time_stages(fwd, device, repeats, warmup=2):
     """Median [ms] of each forward stage, from runs with a synchronising StageTimer around every stage."""
     timer = StageTimer(device)
-    for i in range(warmup + repeats):
-        if i == warmup:
-            timer.times.clear()
-        fwd(stage=timer)
+    timer.run(lambda t: fwd(stage=t), warmup=warmup, repeats=repeats)
     return timer.medians()
 
 
