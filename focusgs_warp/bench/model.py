@@ -114,10 +114,7 @@ def _infer_once(model, sample, precision, stage=None):
 
 def bench_inference(model, sample, precision: str, device, warmup: int, repeats: int) -> dict:
     timer = StageTimer(device)
-    for i in range(warmup + repeats):
-        if i == warmup:
-            timer.times.clear()
-        recon = _infer_once(model, sample, precision, timer)
+    recon = timer.run(lambda t: _infer_once(model, sample, precision, t), warmup=warmup, repeats=repeats)
 
     def reconstruct():
         with torch.no_grad(), autocast(device, precision):

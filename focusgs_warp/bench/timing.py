@@ -56,5 +56,14 @@ class StageTimer:
     def medians(self) -> dict[str, float]:
         return {k: statistics.median(v) for k, v in self.times.items()}
 
+    def run(self, fn: Callable[["StageTimer"], object], *, warmup: int, repeats: int):
+        """``fn(self)`` ``warmup + repeats`` times, keeping only the last ``repeats`` runs' times; the last result."""
+        result = None
+        for i in range(warmup + repeats):
+            if i == warmup:
+                self.times.clear()
+            result = fn(self)
+        return result
+
 
 __all__ = ["StageTimer", "synchronize", "time_median_ms"]
