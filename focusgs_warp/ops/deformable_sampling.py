@@ -31,15 +31,15 @@ from collections.abc import Sequence
 import torch
 
 from focusgs_warp.checks import check_same_device, check_tensor
-from focusgs_warp.runtime import init, stream_scope, wp_view
+from focusgs_warp.runtime import init, stream_scope, wp_float, wp_view
 
 _FLOATS = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 
 def _vec2(dtype: torch.dtype):
-    import warp as wp
+    from focusgs_warp.kernels.generic import vec
 
-    return wp.vec2d if dtype == torch.float64 else wp.vec2
+    return vec(2, wp_float(dtype))
 
 
 def _channels_last(feature_maps: Sequence[torch.Tensor], dtype: torch.dtype) -> torch.Tensor:
