@@ -23,8 +23,8 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from focusgs_warp.bench.model import StageTimer, model_config, synthetic_sample  # noqa: E402
-from focusgs_warp.bench.timing import synchronize  # noqa: E402
+from focusgs_warp.bench.model import model_config, synthetic_sample  # noqa: E402
+from focusgs_warp.bench.timing import StageTimer, synchronize  # noqa: E402
 from focusgs_warp.model import deformable_attention as da  # noqa: E402
 from focusgs_warp.model.focusgs import FocusGS  # noqa: E402
 from focusgs_warp.report import device_name  # noqa: E402
