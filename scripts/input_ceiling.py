@@ -29,6 +29,7 @@ sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..")
 
 from focusgs_warp.data.dataset import BenchmarkDataset  # noqa: E402
 from focusgs_warp.eval.metrics import psnr  # noqa: E402
+from focusgs_warp.geometry import pixel_rays  # noqa: E402
 from focusgs_warp.ops.rasterize import rasterize  # noqa: E402
 
 ALPHA_CAP = 0.99
@@ -37,21 +38,14 @@ ALPHA_CAP = 0.99
 def pixel_gaussians(views, sky_depth: float, footprint: float) -> dict[str, torch.Tensor]:
     """One Gaussian per pixel of ``views`` at its depth (0 = sky -> ``sky_depth``), coloured by the pixel."""
     v, h, w = views.count, views.height, views.width
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32) + 0.5, torch.arange(w, dtype=torch.float32) + 0.5,
-                            indexing="ij")
     depth = torch.where(views.depths > 0, views.depths, torch.full_like(views.depths, sky_depth))  # [V, H, W]
-    means, scales = [], []
-    for i in range(v):
-        k = views.Ks[i]
-        ray = torch.stack([(xs - k[0, 2]) / k[0, 0], (ys - k[1, 2]) / k[1, 1], torch.ones_like(xs)], dim=-1)
-        cam = ray * depth[i, ..., None]  # camera-z depth
-        c2w = torch.linalg.inv(views.viewmats[i])
-        means.append(cam.reshape(-1, 3) @ c2w[:3, :3].T + c2w[:3, 3])
-        scales.append((footprint * depth[i] / k[0, 0]).reshape(-1, 1).expand(-1, 3))
+    origins, dirs = pixel_rays(views.Ks, views.viewmats, h, w)  # dirs with unit camera z: origin + d dir at depth d
+    means = (origins + depth[..., None] * dirs).reshape(-1, 3)
+    scales = (footprint * depth / views.Ks[:, 0, 0, None, None]).reshape(-1, 1).expand(-1, 3)
     n = v * h * w
     return {
-        "means": torch.cat(means),
-        "log_scales": torch.cat(scales).log(),
+        "means": means,
+        "log_scales": scales.log(),
         "opacity_logits": torch.full((n,), torch.logit(torch.tensor(ALPHA_CAP)).item()),
         "color_logits": torch.logit(views.images.reshape(-1, 3).clamp(1e-3, 1 - 1e-3)),
     }
