@@ -171,10 +171,15 @@ def raster_bin_emit(
     dbits = raster_float_bits(wp.float32(splats.depths[pair]))
     head = wp.int64(img) << wp.int64(grid.tile_bits + 32)
     j = offsets[tid]
+    # This pair's slots end at `end`. The tests below repeat raster_bin_count's and fill them exactly; the bound
+    # only keeps a disagreement between the two kernels from writing into the next pair's slots or past the array.
+    end = j + counts[tid]
     for ty in range(b[2], b[3] + 1):
         for tx in range(b[0], b[1] + 1):
             if grid.ellipse_test != 0 and not raster_tile_reached(m, c, level, tx, ty, grid.width, grid.height):
                 continue
+            if j == end:
+                return
             keys[j] = head | (wp.int64(ty * grid.tiles_x + tx) << wp.int64(32)) | dbits
             pair_ids[j] = pair
             j += 1

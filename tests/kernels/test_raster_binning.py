@@ -196,6 +196,32 @@ def test_emit_sort_ranges_list_each_tile_by_depth(device, wdev, ellipse_test):
             assert ids[start[slot]:end[slot]] == expect
 
 
+def test_emit_writes_no_more_than_its_counts(device, wdev):
+    """Counts short of the true tile count (a count/emit disagreement): each pair writes only its own slots, and the
+    first ``count`` of them are its first tiles in emit order; nothing lands past the array's used part."""
+    n = 12
+    m2, conics, opac, ext, depth = _splats(1, n, device)
+    image_view = torch.zeros(1, dtype=torch.int32, device=device)
+    image_range = torch.tensor([[0, n]], dtype=torch.int32, device=device)
+    grid = kb.raster_grid(n_images=1, n_gaussians=n, width=W, height=H, ellipse_test=False)
+    splats, ext_wp, counts = _count(grid, m2, conics, opac, ext, depth, image_view, image_range, device)
+    assert int(counts.max()) > 1, "the scene must have splats over several tiles"
+    short = counts.clamp(max=1)
+    offsets = torch.cumsum(short, 0, dtype=torch.int32) - short
+    n_short = int(short.sum())
+    keys = torch.full((n_short + 8,), -1, dtype=torch.int64, device=device)
+    ids = torch.full((n_short + 8,), -1, dtype=torch.int32, device=device)
+    kb.raster_bin_emit_launch(grid, splats, ext_wp, wp_view(opac), wp_view(image_view), wp_view(short),
+                              wp_view(offsets), wp_view(keys), wp_view(ids))
+    ids, keys = ids.cpu().tolist(), keys.cpu().tolist()
+    assert ids[n_short:] == [-1] * 8 and keys[n_short:] == [-1] * 8
+    m2n, _, _, extn, _ = _numpy(m2, conics, opac, ext, depth)
+    for p in torch.nonzero(short.cpu()).flatten().tolist():
+        j = int(offsets[p])
+        ty, tx = min(_box_tiles(m2n[p], extn[p]))  # the loop runs rows, then columns: the first tile is the min
+        assert ids[j] == p and (keys[j] >> 32) & ((1 << grid.tile_bits) - 1) == ty * 3 + tx
+
+
 def test_ranges_of_hand_made_keys(device, wdev):
     """Slots 0, 2, 5 own runs [0, 2), [2, 3), [3, 6); untouched slots keep their (zero) contents."""
     slots = np.array([0, 0, 2, 5, 5, 5], dtype=np.int64)
