@@ -13,11 +13,15 @@ backward). Features are read with ``F.grid_sample(bilinear, zeros, align_corners
 map cell centres at any stride. The weighted sum over V, L, P goes through an output Linear and a
 residual ("add") or a concatenation ("cat"). ``sampler`` picks how that sum is read: :func:`sample_multiview`
 (torch, per-view ``grid_sample``) or :func:`focusgs_warp.ops.deformable_sampling.sample_multiview_warp` (fused
-Warp kernels, no host sync); both give the same values and gradients upstream of the softmax.
+Warp kernels, no host sync); both give the same values and gradients upstream of the softmax. ``key_points`` picks
+how the key points are built and projected: :func:`gaussian_key_points` + :func:`project_to_unit` (torch, ~80
+operators forward) or :func:`focusgs_warp.ops.key_points.project_key_points_warp` (one fused Warp launch forward,
+one backward); same values, mask and gradients.
 
 :class:`MultiViewAggregation` is the part after the key points (projection, weights, sampling, output
-projection); the volume branch reuses it with pillar key points. Shapes: ``Q`` queries, ``V`` views,
-``L`` levels, ``P`` key points per query, ``G`` groups, ``C`` channels. One scene per call (no batch).
+projection); the volume branch reuses it with pillar key points, and the attention passes it their projection
+instead. Shapes: ``Q`` queries, ``V`` views, ``L`` levels, ``P`` key points per query, ``G`` groups, ``C``
+channels. One scene per call (no batch).
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from focusgs_warp.checks import check_finite_float, check_positive_int, check_te
 from focusgs_warp.config import check_fields
 from focusgs_warp.geometry import project_points
 from focusgs_warp.ops.deformable_sampling import sample_multiview_warp
+from focusgs_warp.ops.key_points import project_key_points_warp
 
 CAMERA_DESCRIPTOR_DIMS = 16  # [R | t] rows (12) + fx/W, fy/H, cx/W, cy/H (4)
 
@@ -50,6 +55,13 @@ class Sampler(str, Enum):
 
     TORCH = "torch"  # sample_multiview: grid_sample + index_add per level and view, 2 host syncs per call
     WARP = "warp"  # sample_multiview_warp: one fused Warp launch forward, two backward, no host sync
+
+
+class KeyPointBackend(str, Enum):
+    """Who builds and projects the key points of the Gaussian queries (same uvn, mask and gradients)."""
+
+    TORCH = "torch"  # gaussian_key_points + project_to_unit: ~80 small torch operators forward per block
+    WARP = "warp"  # project_key_points_warp: one fused Warp launch forward, one backward
 
 
 @dataclass(frozen=True)
@@ -84,6 +96,11 @@ class MultiViewDeformableAttentionConfig:
     """Key points with camera z <= depth_eps [m] are behind the camera and masked."""
     sampler: Sampler = Sampler.TORCH
     """"torch" (:func:`sample_multiview`) or "warp" (fused kernels, :func:`sample_multiview_warp`)."""
+    key_points: KeyPointBackend = KeyPointBackend.TORCH
+    """"torch" (:func:`gaussian_key_points` + :func:`project_to_unit`) or "warp" (one fused kernel forward, one
+    backward: :func:`focusgs_warp.ops.key_points.project_key_points_warp`); same uvn, mask and gradients. "warp"
+    computes in the means' dtype also under bf16 autocast, where the torch path runs its two einsums (rotation,
+    camera transform) as bf16 matmuls; it gives the cameras no gradient (they are data, never parameters)."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -272,13 +289,22 @@ class MultiViewAggregation(nn.Module):
             raw = self.weights_fc(x)
         return raw.reshape(Q, V, cfg.num_levels, self.num_points, cfg.num_groups)
 
-    def forward(self, features, key_points, feature_maps, Ks, viewmats, *, image_size, pos_embed=None):
+    def forward(self, features, key_points, feature_maps, Ks, viewmats, *, image_size, pos_embed=None,
+                projection=None):
         """Aggregate image features at ``key_points`` [Q, P, 3] (world, m) for queries ``features`` [Q, C].
+
+        ``projection``: the key points' ``(uvn [V, Q, P, 2], mask [V, Q, P])`` as :func:`project_to_unit` returns
+        them, already computed (then ``key_points`` is None); by default :func:`project_to_unit` of ``key_points``.
 
         Returns: [Q, C], after the output projection and dropout (no residual).
         """
         cfg = self.config
-        uvn, mask = project_to_unit(key_points, Ks, viewmats, image_size=image_size, eps=cfg.depth_eps)
+        if (key_points is None) == (projection is None):
+            raise ValueError("key_points: give either key_points [Q, P, 3] or projection=(uvn, mask), not both")
+        if projection is None:
+            uvn, mask = project_to_unit(key_points, Ks, viewmats, image_size=image_size, eps=cfg.depth_eps)
+        else:
+            uvn, mask = projection
         logits = self.logits(features, Ks, viewmats, image_size=image_size, pos_embed=pos_embed)
         full = mask.permute(1, 0, 2)[:, :, None, :, None].expand_as(logits)
         if self.training and cfg.attn_drop > 0:
@@ -326,15 +352,33 @@ class MultiViewDeformableAttention(nn.Module):
             nn.init.zeros_(self.learnable_fc.bias)
         self.aggregation = MultiViewAggregation(config, num_points=config.num_points)
 
+    def learned_offsets(self, features) -> torch.Tensor | None:
+        """Learned local offsets [Q, num_learnable, 3] in units of scale, (sigmoid(fc(x)) - 0.5) * learnable_scale;
+        None when num_learnable = 0."""
+        if self.learnable_fc is None:
+            return None
+        learned = torch.sigmoid(self.learnable_fc(features)).reshape(features.shape[0], self.config.num_learnable, 3)
+        return (learned - 0.5) * self.config.learnable_scale
+
     def key_points(self, features, means, scales, quats_wxyz) -> torch.Tensor:
         """World key points [Q, P, 3]: 7 fixed, then the learned ones."""
         Q = features.shape[0]
         # Built per call in the query dtype (a float32 buffer cast to float64 would round fix_scale).
         local = fixed_offsets(self.config.fix_scale, dtype=means.dtype, device=means.device)[None].expand(Q, 7, 3)
-        if self.learnable_fc is not None:
-            learned = torch.sigmoid(self.learnable_fc(features)).reshape(Q, self.config.num_learnable, 3) - 0.5
-            local = torch.cat([local, learned * self.config.learnable_scale], dim=1)
+        learned = self.learned_offsets(features)
+        if learned is not None:
+            local = torch.cat([local, learned], dim=1)
         return gaussian_key_points(means, scales, quats_wxyz, local)
+
+    def project(self, features, means, scales, quats_wxyz, Ks, viewmats, *, image_size):
+        """The key points' ``(uvn [V, Q, P, 2], mask [V, Q, P])`` (:func:`project_to_unit`'s), by ``key_points``."""
+        cfg = self.config
+        if cfg.key_points is KeyPointBackend.WARP:
+            return tuple(project_key_points_warp(means, scales, quats_wxyz, self.learned_offsets(features), Ks,
+                                                 viewmats, fix_scale=cfg.fix_scale, image_size=image_size,
+                                                 eps=cfg.depth_eps))
+        points = self.key_points(features, means, scales, quats_wxyz)
+        return project_to_unit(points, Ks, viewmats, image_size=image_size, eps=cfg.depth_eps)
 
     def forward(self, features, means, scales, quats_wxyz, feature_maps, Ks, viewmats, *, image_size, pos_embed=None):
         cfg = self.config
@@ -347,9 +391,10 @@ class MultiViewDeformableAttention(nn.Module):
             check_tensor("pos_embed", pos_embed, ("Q", cfg.embed_dims), dims=dims)
         channels = cfg.embed_dims if cfg.value_channels is None else cfg.value_channels
         check_cameras(feature_maps, Ks, viewmats, image_size, num_levels=cfg.num_levels, channels=channels, dims=dims)
-        points = self.key_points(features, means, scales, quats_wxyz)
-        out = self.aggregation(features, points, feature_maps, Ks, viewmats, image_size=tuple(image_size),
-                               pos_embed=pos_embed)
+        image_size = tuple(image_size)
+        projection = self.project(features, means, scales, quats_wxyz, Ks, viewmats, image_size=image_size)
+        out = self.aggregation(features, None, feature_maps, Ks, viewmats, image_size=image_size,
+                               pos_embed=pos_embed, projection=projection)
         if cfg.residual is ResidualMode.ADD:
             return out + features
         return torch.cat([out, features], dim=-1)

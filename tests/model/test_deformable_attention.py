@@ -6,6 +6,8 @@ from torch import nn
 
 from focusgs_warp.geometry import look_at_viewmat
 from focusgs_warp.model.deformable_attention import (
+    KeyPointBackend,
+    MultiViewAggregation,
     MultiViewDeformableAttention,
     MultiViewDeformableAttentionConfig,
     Sampler,
@@ -185,7 +187,8 @@ def test_attn_drop_only_in_training():
 @pytest.mark.parametrize(
     "kwargs,field",
     [({"num_groups": 3}, "num_groups"), ({"residual": "mul"}, "residual"), ({"attn_drop": 1.0}, "attn_drop"),
-     ({"num_learnable": -1}, "num_learnable"), ({"depth_eps": 0.0}, "depth_eps"), ({"sampler": "cuda"}, "sampler")],
+     ({"num_learnable": -1}, "num_learnable"), ({"depth_eps": 0.0}, "depth_eps"), ({"sampler": "cuda"}, "sampler"),
+     ({"key_points": "cuda"}, "key_points")],
 )
 def test_bad_config_names_field(kwargs, field):
     """Invalid config values raise an error naming the field."""
@@ -303,3 +306,103 @@ def test_sampler_is_set_from_a_preset_override():
     assert run_preset("focusgs", "tiny").model.completion.attention.sampler is Sampler.TORCH
     with pytest.raises(ConfigError, match="model.completion.attention.sampler"):
         run_preset("focusgs", "tiny", ["model.completion.attention.sampler=triton"])
+
+
+@pytest.mark.parametrize("sampler", ["torch", "warp"])
+@pytest.mark.parametrize("num_learnable,residual,camera", [(2, "add", True), (0, "cat", False)])
+def test_warp_key_points_equal_torch_key_points(device, sampler, num_learnable, residual, camera):
+    """key_points=warp gives key_points=torch's output, input and parameter gradients (float64; partial masking,
+    points behind a camera, a far query), for both samplers."""
+    kw = dict(embed_dims=8, num_groups=2, num_levels=2, num_learnable=num_learnable, learnable_scale=3.0,
+              residual=residual, use_camera_embed=camera, num_cams=3, sampler=sampler)
+    m_torch = _module(MultiViewDeformableAttentionConfig(**kw), torch.float64, device)
+    m_warp = MultiViewDeformableAttention(MultiViewDeformableAttentionConfig(**kw, key_points="warp"))
+    m_warp = m_warp.to(device, torch.float64).eval()
+    m_warp.load_state_dict(m_torch.state_dict())
+    assert m_warp.config.key_points is KeyPointBackend.WARP and m_torch.config.key_points is KeyPointBackend.TORCH
+    Ks, vm = _cameras(torch.float64, device)
+    vm[2] = look_at_viewmat((0.2, 0.1, 0.0), (-1.0, 0.0, 0.0), dtype=torch.float64).to(device)  # among the queries
+    feats, means, scales, quats = _queries(6, 8, torch.float64, device, far=1)
+    maps = [torch.randn(3, 8, h, w, dtype=torch.float64, device=device) for h, w in ((6, 8), (3, 4))]
+    pos = torch.randn(6, 8, dtype=torch.float64, device=device)
+    cot = torch.randn(6, m_torch.config.out_dims, dtype=torch.float64, device=device)
+    _, mask = project_to_unit(m_torch.key_points(feats, means, scales, quats), Ks, vm, image_size=IMAGE, eps=1e-5)
+    assert mask.any() and not mask.all()
+    results = []
+    for m in (m_torch, m_warp):
+        inputs = [t.detach().clone().requires_grad_(True) for t in (feats, means, scales, quats, *maps)]
+        out = m(*inputs[:4], inputs[4:], Ks, vm, image_size=IMAGE, pos_embed=pos)
+        results.append((out, torch.autograd.grad(out, inputs + list(m.parameters()), cot)))
+    (a, ga), (b, gb) = results
+    torch.testing.assert_close(b, a, atol=1e-11, rtol=1e-11)
+    names = ["features", "means", "scales", "quats", "map0", "map1"] + [n for n, _ in m_torch.named_parameters()]
+    for name, x, y in zip(names, ga, gb):
+        torch.testing.assert_close(y, x, atol=1e-10, rtol=1e-10, msg=name)
+    assert ga[1].abs().max() > 0 and ga[3].abs().max() > 0  # the key points' gradients are exercised
+    if num_learnable:
+        assert ga[names.index("learnable_fc.weight")].abs().max() > 0
+
+
+def test_warp_key_points_under_bf16_autocast():
+    """key_points=warp runs inside bf16 autocast (the learned offsets come in bf16) with finite float32 gradients."""
+    cfg = MultiViewDeformableAttentionConfig(embed_dims=8, num_groups=2, num_learnable=2, key_points="warp")
+    m = _module(cfg, torch.float32, "cpu")
+    Ks, vm = _cameras(torch.float32, "cpu")
+    feats, means, scales, quats = _queries(5, 8, torch.float32, "cpu")
+    means.requires_grad_(True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = m(feats, means, scales, quats, [torch.randn(3, 8, 6, 8)], Ks, vm, image_size=IMAGE)
+    out.float().square().sum().backward()
+    assert means.grad.dtype == torch.float32 and torch.isfinite(means.grad).all() and means.grad.abs().max() > 0
+    assert torch.isfinite(m.learnable_fc.weight.grad).all()
+
+
+def test_aggregation_takes_key_points_or_a_projection():
+    """MultiViewAggregation(key_points) equals MultiViewAggregation(None, projection=project_to_unit(key_points))."""
+    cfg = MultiViewDeformableAttentionConfig(embed_dims=8, num_groups=2)
+    agg = MultiViewAggregation(cfg, num_points=4).double().eval()
+    with torch.no_grad():
+        agg.weights_fc.weight.normal_(0.0, 0.4)
+    Ks, vm = _cameras(torch.float64, "cpu")
+    feats = torch.randn(3, 8, dtype=torch.float64)
+    pts = torch.rand(3, 4, 3, dtype=torch.float64) * 2 - 1
+    fmap = [torch.randn(3, 8, 6, 8, dtype=torch.float64)]
+    a = agg(feats, pts, fmap, Ks, vm, image_size=IMAGE)
+    proj = project_to_unit(pts, Ks, vm, image_size=IMAGE, eps=cfg.depth_eps)
+    torch.testing.assert_close(agg(feats, None, fmap, Ks, vm, image_size=IMAGE, projection=proj), a, rtol=0, atol=0)
+    for bad in (dict(key_points=pts, projection=proj), dict(key_points=None)):
+        with pytest.raises(ValueError, match="key_points"):
+            agg(feats, bad.pop("key_points"), fmap, Ks, vm, image_size=IMAGE, **bad)
+
+
+def test_key_points_is_set_from_a_preset_override():
+    """``model.completion.attention.key_points=warp`` reaches every completion block; a FocusGS forward and backward
+    with it runs and matches the default's within float32 rounding."""
+    from tiny_model import tiny_config, tiny_sample
+
+    from focusgs_warp.config import ConfigError
+    from focusgs_warp.model.focusgs import FocusGS
+    from focusgs_warp.presets import run_preset
+
+    cfg = run_preset("focusgs", "tiny", ["model.completion.attention.key_points=warp"])
+    assert cfg.model.completion.attention.key_points is KeyPointBackend.WARP
+    assert run_preset("focusgs", "tiny").model.completion.attention.key_points is KeyPointBackend.TORCH
+    with pytest.raises(ConfigError, match="model.completion.attention.key_points"):
+        run_preset("focusgs", "tiny", ["model.completion.attention.key_points=triton"])
+    import dataclasses
+
+    base = tiny_config("focusgs", n_queries=100)
+    comp = base.completion
+    warp_cfg = dataclasses.replace(base, completion=dataclasses.replace(
+        comp, attention=dataclasses.replace(comp.attention, key_points="warp")))
+    outs = []
+    for c in (base, warp_cfg):
+        torch.manual_seed(0)
+        model = FocusGS(c).train()
+        recon = model(tiny_sample(), generator=torch.Generator().manual_seed(0))
+        recon.gaussians.means.square().sum().backward()
+        block = model.completion.blocks[0].attention
+        outs.append((recon.gaussians.means.detach(), block.aggregation.weights_fc.weight.grad))
+    assert all(b.attention.config.key_points is KeyPointBackend.WARP for b in FocusGS(warp_cfg).completion.blocks)
+    torch.testing.assert_close(outs[1][0], outs[0][0], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(outs[1][1], outs[0][1], rtol=1e-3, atol=1e-4)
