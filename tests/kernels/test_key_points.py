@@ -114,9 +114,19 @@ def test_fwd_is_the_projected_key_points(device, wdev, dtype, Q, V, n_learned):
     assert torch.equal(mask.cpu(), ref_mask)
 
 
-def test_the_case_has_points_behind_outside_and_inside(device, wdev):
+def _reference_points(means, scales, quats, learned):
+    """World key points [Q, P, 3] of the brute force's formula, all at once (to find the depths)."""
+    signs = torch.tensor([FIX, -FIX] * 3)[:, None]
+    fixed = torch.cat([torch.zeros(1, 3), torch.eye(3).repeat_interleave(2, 0) * signs])
+    local = torch.cat([fixed.double()[None].expand(means.shape[0], 7, 3), learned], 1)
+    rots = torch.stack([_rotation(q) for q in quats])
+    return means[:, None] + torch.einsum("qij,qpj->qpi", rots, local * scales[:, None])
+
+
+@pytest.mark.parametrize("Q,V,n_learned", [c for c in CASES if c[1] == 3])
+def test_the_cases_have_points_behind_outside_and_inside(Q, V, n_learned):
     """The camera among the queries sees points behind it; the big query leaves the images; most are seen."""
-    means, scales, quats, learned, Ks, viewmats = _case(9, 3, 6, seed=12)
+    means, scales, quats, learned, Ks, viewmats = _case(Q, V, n_learned, seed=Q + V)
     uvn, mask = _reference(means, scales, quats, learned, Ks, viewmats)
     depth = torch.einsum("vij,qpj->vqpi", viewmats[:, :3, :3], _reference_points(means, scales, quats, learned))
     depth = (depth + viewmats[:, None, None, :3, 3])[..., 2]
@@ -124,13 +134,6 @@ def test_the_case_has_points_behind_outside_and_inside(device, wdev):
     outside = ~behind & ~mask
     assert behind[-1].any() and outside.any() and mask.any() and not mask.all()
     assert torch.isfinite(uvn).all()
-
-
-def _reference_points(means, scales, quats, learned):
-    fixed = torch.cat([torch.zeros(1, 3), torch.eye(3).repeat_interleave(2, 0) * torch.tensor([FIX, -FIX] * 3)[:, None]])
-    local = torch.cat([fixed.double()[None].expand(means.shape[0], 7, 3), learned], 1)
-    rots = torch.stack([_rotation(q) for q in quats])
-    return means[:, None] + torch.einsum("qij,qpj->qpi", rots, local * scales[:, None])
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
