@@ -2,13 +2,36 @@
 
 All functions are differentiable and batched over views; ``viewmats`` are world-to-camera (OpenCV),
 ``Ks`` in pixels, pixel centres at +0.5, depth = camera z.
+
+They run with autocast off, in the promoted dtype of their float tensor arguments (float32 for bfloat16
+points and float32 cameras): under bf16 autocast the einsums below would otherwise run as bf16 matmuls, which
+rounds camera coordinates at street depths by decimetres and pixel coordinates by 1-2 px at 400 px
+(precision.py: camera geometry stays in full precision).
 """
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 
+def full_precision(fn):
+    """``fn`` with autocast off and its float tensor arguments promoted to one dtype (at least their widest)."""
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        tensors = [a for a in args if isinstance(a, torch.Tensor)]
+        floats = [a.dtype for a in tensors if a.is_floating_point()]
+        dtype = functools.reduce(torch.promote_types, floats) if floats else None
+        args = tuple(a.to(dtype) if isinstance(a, torch.Tensor) and a.is_floating_point() else a for a in args)
+        with torch.autocast(device_type=tensors[0].device.type, enabled=False):
+            return fn(*args, **kwargs)
+
+    return wrapped
+
+
+@full_precision
 def camera_centers(viewmats: torch.Tensor) -> torch.Tensor:
     """Camera centres in world, [V, 3], from world-to-camera ``viewmats`` [V, 4, 4]."""
     R = viewmats[..., :3, :3]
@@ -16,6 +39,7 @@ def camera_centers(viewmats: torch.Tensor) -> torch.Tensor:
     return -(R.transpose(-1, -2) @ t)[..., 0]
 
 
+@full_precision
 def pixel_rays(Ks: torch.Tensor, viewmats: torch.Tensor, height: int, width: int):
     """Ray origins and directions for every pixel centre.
 
@@ -46,6 +70,7 @@ def plucker_rays(origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
     return torch.cat([torch.cross(origins, d, dim=-1), d], dim=-1)
 
 
+@full_precision
 def project_points(points: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tensor, *, eps: float = 1e-5):
     """Project world points into every view.
 

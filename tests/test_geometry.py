@@ -43,3 +43,29 @@ def test_plucker_moment_is_origin_independent_along_ray():
     a = plucker_rays(o, d)
     b = plucker_rays(o + 3.0 * d, d)
     torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+
+
+def test_geometry_ignores_bf16_autocast():
+    """Under bf16 autocast the projection, rays and key points keep full precision (their einsums would otherwise
+    run as bf16 matmuls: decimetres at 50 m, 1-2 px at 400 px) and take bf16 points up to the cameras' dtype."""
+    from focusgs_warp.model.deformable_attention import gaussian_key_points
+
+    g = torch.Generator().manual_seed(0)
+    Ks = torch.tensor([[320.0, 0.0, 200.0], [0.0, 320.0, 112.0], [0.0, 0.0, 1.0]]).repeat(2, 1, 1)
+    viewmats = torch.stack([look_at_viewmat((0.0, 0.0, 1.5), (40.0, 3.0, 1.0)),
+                            look_at_viewmat((1.0, -2.0, 1.6), (-30.0, 20.0, 2.0))])
+    points = torch.rand(50, 4, 3, generator=g) * torch.tensor([80.0, 60.0, 5.0]) - torch.tensor([40.0, 30.0, 0.0])
+    quats = torch.randn(50, 4, generator=g)
+    scales, local = torch.rand(50, 3, generator=g) + 0.1, torch.randn(50, 5, 3, generator=g)
+    plain = (project_points(points, Ks, viewmats), pixel_rays(Ks, viewmats, 8, 12),
+             gaussian_key_points(points[:, 0], scales, quats, local))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        cast = (project_points(points, Ks, viewmats), pixel_rays(Ks, viewmats, 8, 12),
+                gaussian_key_points(points[:, 0], scales, quats, local.bfloat16()))
+        from_bf16 = project_points(points.bfloat16(), Ks, viewmats)[0]
+    for a, b in zip(torch.utils._pytree.tree_leaves(plain), torch.utils._pytree.tree_leaves(cast)):
+        assert a.dtype == b.dtype
+        if a.is_floating_point() and b is not cast[2]:
+            torch.testing.assert_close(b, a, rtol=0, atol=0)
+    torch.testing.assert_close(cast[2], gaussian_key_points(points[:, 0], scales, quats, local.bfloat16().float()))
+    assert from_bf16.dtype == torch.float32

@@ -36,7 +36,7 @@ from torch import nn
 from focusgs_warp import paper
 from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
 from focusgs_warp.config import check_fields
-from focusgs_warp.geometry import project_points
+from focusgs_warp.geometry import full_precision, project_points
 from focusgs_warp.ops.deformable_sampling import sample_multiview_warp
 from focusgs_warp.ops.key_points import project_key_points_warp
 
@@ -99,8 +99,8 @@ class MultiViewDeformableAttentionConfig:
     key_points: KeyPointBackend = KeyPointBackend.TORCH
     """"torch" (:func:`gaussian_key_points` + :func:`project_to_unit`) or "warp" (one fused kernel forward, one
     backward: :func:`focusgs_warp.ops.key_points.project_key_points_warp`); same uvn, mask and gradients. "warp"
-    computes in the means' dtype also under bf16 autocast, where the torch path runs its two einsums (rotation,
-    camera transform) as bf16 matmuls; it gives the cameras no gradient (they are data, never parameters)."""
+    computes in the means' dtype, as the torch path does (autocast off in its geometry, also under bf16 autocast);
+    it gives the cameras no gradient (they are data, never parameters)."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -149,10 +149,13 @@ def fixed_offsets(fix_scale: float, *, dtype=None, device=None) -> torch.Tensor:
     return torch.cat([torch.zeros(1, 3, dtype=dtype, device=device), torch.stack([eye, -eye], 1).reshape(6, 3)])
 
 
+@full_precision
 def gaussian_key_points(means, scales, quats_wxyz, local_offsets) -> torch.Tensor:
     """World key points [Q, P, 3] = mean + R(quat) (local_offsets * scale).
 
-    ``local_offsets`` [Q, P, 3] or [P, 3] are in units of the per-axis scales [Q, 3] (metres).
+    ``local_offsets`` [Q, P, 3] or [P, 3] are in units of the per-axis scales [Q, 3] (metres). Autocast off, in
+    the inputs' promoted dtype (:func:`focusgs_warp.geometry.full_precision`): bf16 learned offsets and float32
+    Gaussians give float32 points, as the fused ``key_points: warp`` path computes them.
     """
     local = local_offsets * scales[:, None, :]
     return means[:, None, :] + torch.einsum("qij,qpj->qpi", quat_to_rotmat(quats_wxyz), local)

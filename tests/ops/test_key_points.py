@@ -107,15 +107,15 @@ def test_gradcheck_float64():
     assert torch.autograd.gradcheck(lambda *a: _warp_path(*a, Ks, vm).uvn, args, eps=1e-6, atol=1e-5, rtol=1e-6)
 
 
-def test_autocast_bf16_stays_float32():
+@pytest.mark.parametrize("torch_autocast", [False, True], ids=["torch-fp32", "torch-autocast"])
+def test_autocast_bf16_stays_float32(torch_autocast):
     """Under bf16 autocast (learned offsets in bf16, as the model's Linear gives them) the op computes in float32:
-    it equals the torch path run without autocast. (The torch path under autocast runs its two einsums as bf16
-    bmm, so its key points and camera coordinates are bf16-rounded; it is not the reference here.)"""
+    it equals the torch path, run without autocast and under it (whose geometry turns autocast off)."""
     means, scales, quats, learned = _queries(5, 2, torch.float32, "cpu", seed=1)
     Ks, vm = _cameras(torch.float32, "cpu")
     cot = torch.randn(3, 5, 9, 2)
     results = []
-    for fn, autocast in ((_warp_path, True), (_torch_path, False)):
+    for fn, autocast in ((_warp_path, True), (_torch_path, torch_autocast)):
         leaves = [t.detach().clone().requires_grad_(True) for t in (means, scales, quats, learned)]
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
             uvn, mask = fn(leaves[0], leaves[1], leaves[2], leaves[3].bfloat16(), Ks, vm)
