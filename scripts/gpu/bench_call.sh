@@ -7,5 +7,3 @@ bash scripts/gpu/cuda_tests.sh 240
 q() { grep -v -i warn | tail -"$1"; }
 timeout 60 python3 -m pytest -q -s -p no:cacheprovider tests/ops/test_gsplat_parity.py 2>&1 | q 8
 timeout 100 python3 -m focusgs_warp.cli bench raster --tile-test ellipse,box --out $OUT/raster.json 2>&1 | q 10
-# The paper U-Net alone: eager, channels-last, all-joint attention (the scope sweep), torch.compile; top kernels.
-timeout 140 python3 scripts/gpu/unet_probe.py --out $OUT/unet_probe.json 2>&1 | grep -E "^\{|torch|Error" | tail -6
