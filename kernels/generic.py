@@ -13,7 +13,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from typing import Any
+
 import warp as wp
+
+wp.set_module_options({"enable_backward": False})
 
 FLOAT_TYPES = (wp.float32, wp.float64)
 
@@ -57,3 +61,17 @@ def fill_struct(struct_type, **fields):
             raise AttributeError(f"{struct_type.key}: no field {name!r}")
         setattr(s, name, value)
     return s
+
+
+@wp.func
+def quat_to_rotmat(q: Any):
+    """Rotation matrix of the unit quaternion ``q = (w, x, y, z)`` (already normalised), either float type."""
+    w = q[0]
+    x = q[1]
+    y = q[2]
+    z = q[3]
+    one = type(w)(1.0)
+    two = type(w)(2.0)
+    return wp.matrix(one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
+                     two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
+                     two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y), shape=(3, 3))

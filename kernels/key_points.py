@@ -30,7 +30,7 @@ from typing import Any
 
 import warp as wp
 
-from focusgs_warp.kernels.generic import fill_struct, float_struct, mat, overload_floats, vec
+from focusgs_warp.kernels.generic import fill_struct, float_struct, mat, overload_floats, quat_to_rotmat, vec
 
 wp.set_module_options({"enable_backward": False})
 
@@ -69,20 +69,6 @@ def key_points_unit_quat(quat: Any):
     """(quat / max(|quat|, 1e-12), |quat|), F.normalize's normalisation."""
     n = wp.length(quat)
     return quat / wp.max(n, type(n)(NORMALIZE_EPS)), n
-
-
-@wp.func
-def key_points_rotation(qn: Any):
-    """Rotation matrix of the unit quaternion (w, x, y, z), as ``quat_to_rotmat``."""
-    w = qn[0]
-    x = qn[1]
-    y = qn[2]
-    z = qn[3]
-    one = type(w)(1.0)
-    two = type(w)(2.0)
-    return wp.matrix(one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
-                     two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
-                     two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y), shape=(3, 3))
 
 
 @wp.func
@@ -136,7 +122,7 @@ def key_points_fwd(
     q, p = wp.tid()
     qn, _n = key_points_unit_quat(quats_wxyz[q])
     local = wp.cw_mul(key_points_local(learned, q, p, options.fix_scale), scales[q])
-    point = means[q] + key_points_rotation(qn) * local
+    point = means[q] + quat_to_rotmat(qn) * local
     zero = type(options.eps)(0.0)
     one = type(options.eps)(1.0)
     for v in range(viewmats.shape[0]):
@@ -169,7 +155,7 @@ def key_points_bwd(
     q = wp.tid()
     quat = quats_wxyz[q]
     qn, n = key_points_unit_quat(quat)
-    R = key_points_rotation(qn)
+    R = quat_to_rotmat(qn)
     scale = scales[q]
     mean = means[q]
     zero = type(options.eps)(0.0)

@@ -19,7 +19,7 @@ from typing import Any
 
 import warp as wp
 
-from focusgs_warp.kernels.generic import fill_struct, float_struct, mat, overload_floats, vec
+from focusgs_warp.kernels.generic import fill_struct, float_struct, mat, overload_floats, quat_to_rotmat, vec
 
 wp.set_module_options({"enable_backward": False})
 
@@ -45,22 +45,6 @@ RasterSplats = float_struct("RasterSplats", __name__, lambda s: {
     "conics": wp.array(dtype=vec(3, s)),  # [V*N] upper triangle of the inverse 2D covariance
     "depths": wp.array(dtype=s),  # [V*N] camera z, metres
 })
-
-
-@wp.func
-def raster_quat_to_rotmat(q: Any):
-    # q = (w, x, y, z), already normalised
-    w = q[0]
-    x = q[1]
-    y = q[2]
-    z = q[3]
-    one = type(w)(1.0)
-    two = type(w)(2.0)
-    return wp.matrix(
-        one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
-        two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
-        two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y), shape=(3, 3),
-    )
 
 
 @wp.func
@@ -202,7 +186,7 @@ def raster_project_fwd(
     # undefined inputs are culled, not rendered (the validating path rejects them instead)
     if not raster_inputs_defined(qraw, s3, K, W):
         return
-    M = raster_quat_to_rotmat(wp.normalize(qraw)) * wp.diag(s3)
+    M = quat_to_rotmat(wp.normalize(qraw)) * wp.diag(s3)
     J = raster_jacobian(K, p, raster_clip_limits(K, cam.width, cam.height))
     cov = raster_cov2d(J, raster_cov_camera(W, M), cam.eps2d)
     det = cov[0, 0] * cov[1, 1] - cov[0, 1] * cov[1, 0]
@@ -269,7 +253,7 @@ def raster_project_bwd(
         lim = raster_clip_limits(K, cam.width, cam.height)
         qraw = gaussians.quats[n]
         q = wp.normalize(qraw)
-        R = raster_quat_to_rotmat(q)
+        R = quat_to_rotmat(q)
         s = gaussians.scales[n]
         M = R * wp.diag(s)
         cov_c = raster_cov_camera(W, M)

@@ -22,6 +22,16 @@ def scaled(pair: Any, out: wp.array(dtype=Any)):
 generic.overload_floats(scaled, lambda s: {"pair": Pair[s], "out": wp.array(dtype=s)})
 
 
+@wp.kernel(enable_backward=False)
+def rotations(quats: wp.array(dtype=Any), out: wp.array(dtype=Any)):
+    i = wp.tid()
+    out[i] = generic.quat_to_rotmat(quats[i])
+
+
+generic.overload_floats(rotations, lambda s: {"quats": wp.array(dtype=generic.vec(4, s)),
+                                              "out": wp.array(dtype=generic.mat(3, 3, s))})
+
+
 def test_float_struct_makes_one_struct_per_type():
     assert set(Pair) == set(generic.FLOAT_TYPES)
     assert Pair[wp.float32] is not Pair[wp.float64]
@@ -43,3 +53,21 @@ def test_overloaded_kernel_computes_in_its_type(wdev, scalar):
 def test_fill_struct_rejects_unknown_fields():
     with pytest.raises(AttributeError, match="valuez"):
         generic.fill_struct(Pair[wp.float32], valuez=None)
+
+
+@pytest.mark.parametrize("scalar", generic.FLOAT_TYPES)
+def test_quat_to_rotmat_matches_the_axis_angle_rotation(wdev, scalar):
+    """q = (cos a/2, sin a/2 n) rotates by a about n: Rodrigues' formula, computed independently in numpy."""
+    rng = np.random.default_rng(0)
+    axes = rng.normal(size=(16, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = rng.uniform(-np.pi, np.pi, size=16)
+    quats = np.concatenate([np.cos(angles / 2)[:, None], np.sin(angles / 2)[:, None] * axes], axis=1)
+    out = wp.zeros(16, dtype=generic.mat(3, 3, scalar), device=wdev)
+    wp.launch(rotations, dim=16, inputs=[wp.array(quats, dtype=generic.vec(4, scalar), device=wdev)], outputs=[out],
+              device=wdev)
+    cross = np.array([[[0, -n[2], n[1]], [n[2], 0, -n[0]], [-n[1], n[0], 0]] for n in axes])
+    expect = (np.eye(3) + np.sin(angles)[:, None, None] * cross
+              + (1 - np.cos(angles))[:, None, None] * cross @ cross)
+    tol = 1e-6 if scalar == wp.float32 else 1e-13
+    np.testing.assert_allclose(out.numpy(), expect, atol=tol)
