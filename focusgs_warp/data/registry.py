@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
+import dataclasses
 from dataclasses import dataclass, field
 from enum import Enum
 
 from torch.utils.data import Dataset
 
 from focusgs_warp.config import ConfigError, check_fields
+from focusgs_warp.data.build import SPLITS
 from focusgs_warp.data.dataset import BenchmarkDataset
 from focusgs_warp.data.omniscene import OmniSceneBins
 from focusgs_warp.data.online import OnlineConfig, open_online
@@ -79,6 +81,20 @@ def open_dataset(cfg: DataConfig, split: str) -> Dataset:
     return DATASETS[cfg.kind](cfg, split)
 
 
+def at_root(cfg: DataConfig, root: str) -> DataConfig:
+    """``cfg`` reading ``root`` instead: the ``--data`` of ``focusgs eval``, ``render`` and ``view``.
+
+    A run on the online kind names the folder of its USD streets, where missing test streets are generated. Given
+    a ``focusgs data build`` folder instead (a ``<split>/manifest.json`` inside, as ``focusgs demo`` writes), the
+    samples are read from it (kind synthetic); before, the online kind generated its own test streets there and
+    scored those, not the samples asked for.
+    """
+    kind = cfg.kind
+    if kind is DataKind.ONLINE and any(os.path.isfile(os.path.join(root, s, "manifest.json")) for s in SPLITS):
+        kind = DataKind.SYNTHETIC
+    return dataclasses.replace(cfg, root=root, kind=kind)
+
+
 def _existing_root(cfg: DataConfig) -> str:
     if not os.path.isdir(cfg.root):
         raise ConfigError(f"data.root: dataset folder not found: {cfg.root!r} (build one with `focusgs data build`)")
@@ -110,4 +126,4 @@ def _open_online(cfg: DataConfig, split: str) -> Dataset:
     return open_online(cfg.online, split, scene_dir=cfg.root, resolution=tuple(cfg.resolution))
 
 
-__all__ = ["DATASETS", "DataConfig", "DataKind", "open_dataset", "register"]
+__all__ = ["DATASETS", "DataConfig", "DataKind", "at_root", "open_dataset", "register"]

@@ -9,7 +9,7 @@ import os
 import torch
 
 from focusgs_warp.cli_types import count
-from focusgs_warp.data.registry import DataKind, open_dataset
+from focusgs_warp.data.registry import DataKind, at_root, open_dataset
 from focusgs_warp.errors import UserError
 from focusgs_warp.eval.evaluate import evaluate
 from focusgs_warp.eval.metrics import LpipsMetric
@@ -42,7 +42,7 @@ def main(args) -> int:
     configure(check_precision(args.precision, name="--precision"))
     device = torch.device(args.device) if args.device else default_device()
     model, cfg, _ = model_from_checkpoint(args.checkpoint, device=device)
-    data = dataclasses.replace(cfg.data, root=args.data) if args.data else cfg.data
+    data = at_root(cfg.data, args.data) if args.data else cfg.data
     if args.data_kind is not None:
         if args.data is None:
             raise UserError("--data-kind: give --data too (the folder of that kind of dataset)")

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 
 import numpy as np
 import torch
 
 from focusgs_warp.cli_types import count
-from focusgs_warp.data.registry import open_dataset
+from focusgs_warp.data.registry import at_root, open_dataset
 from focusgs_warp.errors import UserError, writing
 from focusgs_warp.model.decoder import render
 from focusgs_warp.restore import default_device, model_from_checkpoint
@@ -60,7 +59,7 @@ def _write_bytes_atomic(path: str, data: bytes) -> None:
 def main(args) -> int:
     device = torch.device(args.device) if args.device else default_device()
     model, cfg, _ = model_from_checkpoint(args.checkpoint, device=device)
-    data = dataclasses.replace(cfg.data, root=args.data) if args.data else cfg.data
+    data = at_root(cfg.data, args.data) if args.data else cfg.data
     split = args.split or data.eval_split
     dataset = open_dataset(data, split)
     if args.index >= len(dataset):

@@ -12,13 +12,12 @@ Bad input raises ValueError / FileNotFoundError with one line that names the pat
 
 from __future__ import annotations
 
-import dataclasses
 import os
 
 import numpy as np
 import torch
 
-from focusgs_warp.data.registry import open_dataset
+from focusgs_warp.data.registry import at_root, open_dataset
 from focusgs_warp.io import import_gaussians, import_ply
 from focusgs_warp.io.usd import open_stage
 from focusgs_warp.io.usd_cameras import OPENCV_TO_USD_CAMERA, Cameras
@@ -135,7 +134,7 @@ def scene_from_checkpoint(checkpoint: str, *, data: str | None = None, split: st
     if not os.path.isfile(checkpoint):
         raise FileNotFoundError(f"--checkpoint: no such file {checkpoint!r}")
     model, cfg, _ = model_from_checkpoint(checkpoint, device=device)
-    data_cfg = dataclasses.replace(cfg.data, root=data) if data else cfg.data
+    data_cfg = at_root(cfg.data, data) if data else cfg.data
     dataset = open_dataset(data_cfg, split or data_cfg.eval_split)
     if not 0 <= index < len(dataset):
         raise ValueError(f"--index: expected 0 <= index < {len(dataset)} (samples in {data_cfg.root!r}), got {index}")
