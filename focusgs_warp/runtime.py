@@ -59,12 +59,16 @@ def wp_view(tensor: torch.Tensor, dtype=None):
 
     ``dtype`` packs the last axis (``wp.vec3`` views ``[N, 3]`` as ``[N]`` vec3); None keeps the scalar type.
     A non-contiguous input is copied first, so a tensor that a kernel writes must be contiguous (the ops
-    allocate their outputs, which always are).
+    allocate their outputs, which always are). An empty tensor may carry any strides (one made from numpy keeps
+    zero strides, which ``.contiguous()`` does not change and Warp's vector views reject): it is viewed as a fresh
+    row-major empty tensor of its shape, since there is no storage to share.
     """
     import warp as wp
 
     tensor = tensor.detach()
-    if not tensor.is_contiguous():
+    if tensor.numel() == 0:
+        tensor = torch.empty(tensor.shape, dtype=tensor.dtype, device=tensor.device)
+    elif not tensor.is_contiguous():
         tensor = tensor.contiguous()
     return wp.from_torch(tensor, dtype=dtype, requires_grad=False)
 

@@ -51,10 +51,8 @@ class KeyPointProjection:
 
 
 def _dense(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """``t`` detached, in ``dtype``, with row-major strides (an empty tensor may carry any strides, which Warp's
-    vector views reject, and ``.contiguous()`` keeps them)."""
-    t = t.detach().to(dtype)
-    return t.contiguous() if t.numel() else torch.empty(t.shape, dtype=dtype, device=t.device)
+    """``t`` detached, contiguous, in ``dtype`` (saved for backward, whose gradients are ``empty_like`` these)."""
+    return t.detach().to(dtype).contiguous()
 
 
 def _views(dtype: torch.dtype, means, scales, quats, learned, Ks, viewmats) -> list:
