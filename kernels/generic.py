@@ -75,3 +75,23 @@ def quat_to_rotmat(q: Any):
     return wp.matrix(one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
                      two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
                      two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y), shape=(3, 3))
+
+
+@wp.func
+def quat_to_rotmat_vjp(q: Any, g: Any):
+    """Gradient with respect to the unit quaternion ``q = (w, x, y, z)`` of ``<g, quat_to_rotmat(q)>``, ``g`` the
+    3x3 cotangent of the matrix (no normalisation: the callers' own normalisations add theirs)."""
+    w = q[0]
+    x = q[1]
+    y = q[2]
+    z = q[3]
+    two = type(w)(2.0)
+    four = type(w)(4.0)
+    gw = two * (-z * g[0, 1] + y * g[0, 2] + z * g[1, 0] - x * g[1, 2] - y * g[2, 0] + x * g[2, 1])
+    gx = two * (y * g[0, 1] + z * g[0, 2] + y * g[1, 0] - w * g[1, 2] + z * g[2, 0] + w * g[2, 1])
+    gx = gx - four * x * (g[1, 1] + g[2, 2])
+    gy = two * (x * g[0, 1] + w * g[0, 2] + x * g[1, 0] + z * g[1, 2] - w * g[2, 0] + z * g[2, 1])
+    gy = gy - four * y * (g[0, 0] + g[2, 2])
+    gz = two * (-w * g[0, 1] + x * g[0, 2] + w * g[1, 0] + y * g[1, 2] + x * g[2, 0] + y * g[2, 1])
+    gz = gz - four * z * (g[0, 0] + g[1, 1])
+    return wp.vector(gw, gx, gy, gz)

@@ -30,7 +30,8 @@ from typing import Any
 
 import warp as wp
 
-from focusgs_warp.kernels.generic import fill_struct, float_struct, mat, overload_floats, quat_to_rotmat, vec
+from focusgs_warp.kernels.generic import (fill_struct, float_struct, mat, overload_floats, quat_to_rotmat,
+                                          quat_to_rotmat_vjp, vec)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -69,24 +70,6 @@ def key_points_unit_quat(quat: Any):
     """(quat / max(|quat|, 1e-12), |quat|), F.normalize's normalisation."""
     n = wp.length(quat)
     return quat / wp.max(n, type(n)(NORMALIZE_EPS)), n
-
-
-@wp.func
-def key_points_adj_rotation(qn: Any, g: Any):
-    """Gradient w.r.t. the unit quaternion (w, x, y, z) of <g, R(qn)> (g: the 3x3 gradient of R)."""
-    w = qn[0]
-    x = qn[1]
-    y = qn[2]
-    z = qn[3]
-    two = type(w)(2.0)
-    dw = -z * g[0, 1] + y * g[0, 2] + z * g[1, 0] - x * g[1, 2] - y * g[2, 0] + x * g[2, 1]
-    dx = (y * g[0, 1] + z * g[0, 2] + y * g[1, 0] - two * x * g[1, 1] - w * g[1, 2] + z * g[2, 0] + w * g[2, 1]
-          - two * x * g[2, 2])
-    dy = (-two * y * g[0, 0] + x * g[0, 1] + w * g[0, 2] + x * g[1, 0] + z * g[1, 2] - w * g[2, 0] + z * g[2, 1]
-          - two * y * g[2, 2])
-    dz = (-two * z * g[0, 0] - w * g[0, 1] + x * g[0, 2] + w * g[1, 0] - two * z * g[1, 1] + y * g[1, 2]
-          + x * g[2, 0] + y * g[2, 1])
-    return wp.vector(two * dw, two * dx, two * dy, two * dz)
 
 
 @wp.func
@@ -187,7 +170,7 @@ def key_points_bwd(
         adj_R += wp.outer(adj_point, local)
         if p >= NUM_FIXED:
             adj_learned[q, p - NUM_FIXED] = wp.cw_mul(adj_local, scale)
-    adj_qn = key_points_adj_rotation(qn, adj_R)
+    adj_qn = quat_to_rotmat_vjp(qn, adj_R)
     if n >= type(n)(NORMALIZE_EPS):  # d(q / |q|) = (I - qn qn^T) / |q|
         adj_quat = (adj_qn - qn * wp.dot(qn, adj_qn)) / n
     else:  # q / eps: a constant denominator

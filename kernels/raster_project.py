@@ -19,7 +19,8 @@ from typing import Any
 
 import warp as wp
 
-from focusgs_warp.kernels.generic import fill_struct, float_struct, mat, overload_floats, quat_to_rotmat, vec
+from focusgs_warp.kernels.generic import (fill_struct, float_struct, mat, overload_floats, quat_to_rotmat,
+                                          quat_to_rotmat_vjp, vec)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -126,25 +127,6 @@ def raster_cov2d(J: Any, cov_c: Any, eps2d: Any):
 def raster_cov_camera(W: Any, M: Any):
     """Camera-frame 3D covariance ``W (M M^T) W^T``."""
     return W * (M * wp.transpose(M)) * wp.transpose(W)
-
-
-@wp.func
-def raster_rotmat_to_quat_vjp(q: Any, g: Any):
-    # d/dq of <g, R(q)> for q = (w, x, y, z)
-    w = q[0]
-    x = q[1]
-    y = q[2]
-    z = q[3]
-    two = type(w)(2.0)
-    four = type(w)(4.0)
-    gw = two * (-z * g[0, 1] + y * g[0, 2] + z * g[1, 0] - x * g[1, 2] - y * g[2, 0] + x * g[2, 1])
-    gx = two * (y * g[0, 1] + z * g[0, 2] + y * g[1, 0] - w * g[1, 2] + z * g[2, 0] + w * g[2, 1])
-    gx = gx - four * x * (g[1, 1] + g[2, 2])
-    gy = two * (x * g[0, 1] + w * g[0, 2] + x * g[1, 0] + z * g[1, 2] - w * g[2, 0] + z * g[2, 1])
-    gy = gy - four * y * (g[0, 0] + g[2, 2])
-    gz = two * (-w * g[0, 1] + x * g[0, 2] + w * g[1, 0] + y * g[1, 2] + x * g[2, 0] + y * g[2, 1])
-    gz = gz - four * z * (g[0, 0] + g[1, 1])
-    return wp.vector(gw, gx, gy, gz)
 
 
 @wp.func
@@ -280,7 +262,7 @@ def raster_project_bwd(
         adj_R = adj_M * wp.diag(s)
         RtM = wp.transpose(R) * adj_M
         wp.atomic_add(adj_scales, n, wp.vector(RtM[0, 0], RtM[1, 1], RtM[2, 2]))
-        wp.atomic_add(adj_quats, n, raster_quat_normalize_vjp(qraw, q, raster_rotmat_to_quat_vjp(q, adj_R)))
+        wp.atomic_add(adj_quats, n, raster_quat_normalize_vjp(qraw, q, quat_to_rotmat_vjp(q, adj_R)))
     wp.atomic_add(adj_means, n, wp.transpose(W) * adj_p)
 
 

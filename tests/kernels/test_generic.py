@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 import warp as wp
 
 from focusgs_warp.kernels import generic
@@ -30,6 +31,17 @@ def rotations(quats: wp.array(dtype=Any), out: wp.array(dtype=Any)):
 
 generic.overload_floats(rotations, lambda s: {"quats": wp.array(dtype=generic.vec(4, s)),
                                               "out": wp.array(dtype=generic.mat(3, 3, s))})
+
+
+@wp.kernel(enable_backward=False)
+def rotation_vjps(quats: wp.array(dtype=Any), cots: wp.array(dtype=Any), out: wp.array(dtype=Any)):
+    i = wp.tid()
+    out[i] = generic.quat_to_rotmat_vjp(quats[i], cots[i])
+
+
+generic.overload_floats(rotation_vjps, lambda s: {"quats": wp.array(dtype=generic.vec(4, s)),
+                                                  "cots": wp.array(dtype=generic.mat(3, 3, s)),
+                                                  "out": wp.array(dtype=generic.vec(4, s))})
 
 
 def test_float_struct_makes_one_struct_per_type():
@@ -71,3 +83,20 @@ def test_quat_to_rotmat_matches_the_axis_angle_rotation(wdev, scalar):
               + (1 - np.cos(angles))[:, None, None] * cross @ cross)
     tol = 1e-6 if scalar == wp.float32 else 1e-13
     np.testing.assert_allclose(out.numpy(), expect, atol=tol)
+
+
+def test_quat_to_rotmat_vjp_is_the_gradient_of_the_matrix_entries(wdev):
+    """Against torch autograd of the same matrix formula written out (no normalisation), float64."""
+    rng = np.random.default_rng(1)
+    q = torch.tensor(rng.normal(size=(8, 4)), dtype=torch.float64, requires_grad=True)
+    g = torch.tensor(rng.normal(size=(8, 3, 3)), dtype=torch.float64)
+    w, x, y, z = q.unbind(-1)
+    R = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(8, 3, 3)
+    (expect,) = torch.autograd.grad((R * g).sum(), q)
+    out = wp.zeros(8, dtype=generic.vec(4, wp.float64), device=wdev)
+    wp.launch(rotation_vjps, dim=8, inputs=[wp.array(q.detach().numpy(), dtype=generic.vec(4, wp.float64), device=wdev),
+                                            wp.array(g.numpy(), dtype=generic.mat(3, 3, wp.float64), device=wdev)],
+              outputs=[out], device=wdev)
+    np.testing.assert_allclose(out.numpy(), expect.numpy(), rtol=1e-12, atol=1e-12)
