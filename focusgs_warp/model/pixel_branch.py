@@ -324,10 +324,9 @@ class PixelBranch(nn.Module):
         v = features.shape[0]
         x = F.interpolate(self.feat_conv(features), size=(height, width), mode="bilinear", align_corners=False)
         x = F.gelu(x)
-        # Rays stay in the cameras' dtype (float32/64) even under autocast: bf16 rays would move
-        # centres by decimetres at street depths.
-        with torch.autocast(device_type=features.device.type, enabled=False):
-            origins, dirs = pixel_rays(Ks, viewmats, height, width)
+        # Rays stay in the cameras' dtype (float32/64) even under autocast (geometry.full_precision): bf16 rays
+        # would move centres by decimetres at street depths.
+        origins, dirs = pixel_rays(Ks, viewmats, height, width)
         if camera_ids is None:
             camera_ids = torch.arange(v, device=features.device)
         x = x + self.camera_embed(camera_ids.long())[:, :, None, None]
