@@ -1,18 +1,8 @@
 """scripts/equal_steps.py picks the highest step every row has a checkpoint for (a step-count comparison)."""
 
-import importlib.util
 import os
 
 import pytest
-
-ROOT = os.path.join(os.path.dirname(__file__), "..", "..")
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("_equal_steps", os.path.join(ROOT, "scripts", "equal_steps.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _touch(folder, steps):
@@ -22,8 +12,8 @@ def _touch(folder, steps):
     open(os.path.join(folder, "notes.txt"), "w").close()  # not a checkpoint: ignored
 
 
-def test_the_highest_shared_step_is_chosen(tmp_path):
-    mod = _load()
+def test_the_highest_shared_step_is_chosen(tmp_path, load_script):
+    mod = load_script("equal_steps")
     _touch(tmp_path / "focusgs", [100, 200, 300, 551])
     _touch(tmp_path / "pixel_baseline", [100, 200, 300, 400, 1700, 1789])
     steps = {row: mod.checkpoint_steps(str(tmp_path / row)) for row in ("focusgs", "pixel_baseline")}
@@ -32,8 +22,8 @@ def test_the_highest_shared_step_is_chosen(tmp_path):
     assert mod.common_step(steps) == 300
 
 
-def test_no_shared_step_names_the_rows(tmp_path):
-    mod = _load()
+def test_no_shared_step_names_the_rows(tmp_path, load_script):
+    mod = load_script("equal_steps")
     _touch(tmp_path / "a", [551])
     _touch(tmp_path / "b", [500, 1000])
     steps = {row: mod.checkpoint_steps(str(tmp_path / row)) for row in ("a", "b")}
