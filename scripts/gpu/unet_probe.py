@@ -19,7 +19,6 @@ Also the top CUDA kernels of one eager forward (torch.profiler), so the table sa
 import argparse
 import json
 import os
-import statistics
 import sys
 import tempfile
 import time
@@ -30,21 +29,8 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
 
 from focusgs_warp.bench.model import model_config  # noqa: E402
+from focusgs_warp.bench.timing import synchronize, time_median_ms  # noqa: E402
 from focusgs_warp.model.pixel_branch import MultiViewUNet  # noqa: E402
-
-
-def timed(fn, warmup: int, repeats: int, device: str) -> list[float]:
-    for _ in range(warmup):
-        fn()
-    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
-    sync()
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        sync()
-        out.append(1e3 * (time.perf_counter() - t0))
-    return out
 
 
 def main() -> None:
@@ -68,8 +54,11 @@ def main() -> None:
     name = torch.cuda.get_device_name() if cuda else "cpu"
     result = {"device": name, "torch": torch.__version__, "size": [h, w], "config": str(cfg), "rows": []}
     print(f"{name}, torch {torch.__version__}; U-Net input [6, {c_in}, {h}, {w}], bf16 autocast")
-    sync = torch.cuda.synchronize if cuda else (lambda: None)
+    sync = lambda: synchronize(dev)  # noqa: E731
     bf16 = lambda: torch.autocast(dev, torch.bfloat16)  # noqa: E731
+
+    def median(fn) -> float:
+        return round(time_median_ms(fn, device=dev, warmup=a.warmup, repeats=a.repeats)["median_ms"], 2)
 
     x0 = torch.randn(6, c_in, h, w, device=dev)
     base = MultiViewUNet(c_in, cfg).to(dev)
@@ -117,10 +106,10 @@ def main() -> None:
                     y = fn(xg)
                 y.float().square().mean().backward()
 
-            row["forward_ms"] = round(statistics.median(timed(fwd, a.warmup, a.repeats, dev)), 2)
+            row["forward_ms"] = median(fwd)
             if cuda:
                 torch.cuda.reset_peak_memory_stats()
-            row["forward_backward_ms"] = round(statistics.median(timed(fwd_bwd, a.warmup, a.repeats, dev)), 2)
+            row["forward_backward_ms"] = median(fwd_bwd)
             if cuda:
                 row["train_peak_mb"] = round(torch.cuda.max_memory_allocated() / 2**20)
         except Exception as e:  # a variant that cannot run here (no Triton, say) is reported, not fatal
