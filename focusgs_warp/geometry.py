@@ -5,8 +5,8 @@ All functions are differentiable and batched over views; ``viewmats`` are world-
 
 They run with autocast off, in the promoted dtype of their float tensor arguments (float32 for bfloat16
 points and float32 cameras): under bf16 autocast the einsums below would otherwise run as bf16 matmuls, which
-rounds camera coordinates at street depths by decimetres and pixel coordinates by 1-2 px at 400 px
-(precision.py: camera geometry stays in full precision).
+rounds camera coordinates at street depths by decimetres and moved projections by a median 0.16 px, at most
+1.8 px, at 400x224 (precision.py: camera geometry stays in full precision).
 """
 
 from __future__ import annotations

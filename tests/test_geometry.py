@@ -47,7 +47,7 @@ def test_plucker_moment_is_origin_independent_along_ray():
 
 def test_geometry_ignores_bf16_autocast():
     """Under bf16 autocast the projection, rays and key points keep full precision (their einsums would otherwise
-    run as bf16 matmuls: decimetres at 50 m, 1-2 px at 400 px) and take bf16 points up to the cameras' dtype."""
+    run as bf16 matmuls: decimetres at 50 m, up to 1.8 px at 400 px) and take bf16 points up to the cameras' dtype."""
     from focusgs_warp.model.deformable_attention import gaussian_key_points
 
     g = torch.Generator().manual_seed(0)
