@@ -12,6 +12,12 @@ if [ -f /tmp/kernels_failed ] && [ -d .device/prekern ]; then
 fi
 ln -sfn "$PWD/kernels" focusgs_warp/kernels  # this copy of the tree only: the package-dir mapping, without an install
 for whl in .device/wheels/*.whl .device/pywheels/*.whl; do [ -f "$whl" ] && python3 -m zipfile -e "$whl" /tmp/site/; done
+# A wheel repacked as .tar.xz of its unpacked files (usd-core: 16.5 MB instead of 27 MB, so it fits one call beside
+# Warp's first chunk): unpacked once per machine; later calls need not carry it.
+for tx in .device/usd/*.tar.xz; do
+  [ -f "$tx" ] && [ ! -f "/tmp/site/.$(basename "$tx").done" ] && mkdir -p /tmp/site \
+    && python3 -c "import sys, tarfile; tarfile.open(sys.argv[1]).extractall('/tmp/site')" "$tx" && touch "/tmp/site/.$(basename "$tx").done"
+done
 export PYTHONPATH="$PWD:/tmp/site${PYTHONPATH:+:$PYTHONPATH}"
 export PYTHONUNBUFFERED=1 WARP_CACHE_PATH=/tmp/warp-cache
 focusgs() { python3 -m focusgs_warp.cli "$@"; }
