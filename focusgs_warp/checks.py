@@ -7,7 +7,7 @@ one ``dims`` dict, so ``check_tensor("means", means, ("N", 3), dims=d)`` followe
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 
@@ -44,6 +44,29 @@ def check_tensor(
     if finite and tensor.numel() > 0 and not bool(torch.isfinite(tensor).all()):
         raise ValueError(f"{name}: contains NaN or inf values")
     return tensor
+
+
+def finite_check(name: str, tensor: torch.Tensor) -> tuple[torch.Tensor, str]:
+    """The ``check_device_values`` pair "``tensor`` has no NaN or inf", with ``check_tensor``'s message."""
+    return torch.isfinite(tensor).all(), f"{name}: contains NaN or inf values"
+
+
+def check_device_values(checks: Sequence[tuple[torch.Tensor, str | Callable[[], str]]]) -> None:
+    """Several conditions on device values, read back to the host at once: one sync on CUDA, not one per check.
+
+    ``checks`` are ``(condition, message)`` pairs in the order they are reported: ``condition`` a 0-d bool tensor
+    (``torch.isfinite(x).all()``, ``(det.abs() > eps).all()``, ...), all on one device; ``message`` the error text,
+    or a callable making it (only called on failure, so a message may read more device values). Raises
+    ValueError with the message of the first failing pair.
+    """
+    if not checks:
+        return
+    flags = torch.stack([cond.reshape(()) for cond, _ in checks])
+    if bool(flags.all()):  # the one host read when everything holds
+        return
+    for good, (_, message) in zip(flags.tolist(), checks):
+        if not good:
+            raise ValueError(message() if callable(message) else message)
 
 
 def _check_shape(name: str, tensor: torch.Tensor, shape: Sequence[Dim], dims: dict[str, int]) -> None:

@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from focusgs_warp.checks import check_finite_float, check_positive_int, check_same_device, check_tensor
+from focusgs_warp.checks import (check_device_values, check_finite_float, check_positive_int, check_same_device,
+                                 check_tensor, finite_check)
 
 
 def test_shape_names_unify_across_arguments():
@@ -42,3 +43,22 @@ def test_scalar_checks():
 def test_same_device():
     """Tensors on one device pass and report it."""
     assert check_same_device(a=torch.zeros(1), b=torch.zeros(2)) == torch.device("cpu")
+
+
+def test_device_values_report_the_first_failure_and_build_messages_lazily():
+    """check_device_values raises the first failing pair's message; a callable message is made only on failure."""
+    made = []
+
+    def message():
+        made.append(1)
+        return "b: made on failure"
+
+    ok, bad = torch.tensor(True), torch.tensor(False)
+    check_device_values([(ok, "a"), (torch.ones(3, dtype=torch.bool).all(), message)])
+    assert not made
+    with pytest.raises(ValueError, match="^b: made on failure$"):
+        check_device_values([(ok, "a"), (bad, message), (bad, "c")])
+    assert made == [1]
+    with pytest.raises(ValueError, match="x: contains NaN or inf values"):
+        check_device_values([finite_check("w", torch.zeros(2)), finite_check("x", torch.tensor([1.0, float("inf")]))])
+    check_device_values([])  # nothing to read

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import torch
 
-from focusgs_warp.checks import check_finite_float, check_same_device, check_tensor
+from focusgs_warp.checks import check_device_values, check_finite_float, check_same_device, check_tensor, finite_check
 from focusgs_warp.runtime import init, stream_scope, wp_view
 
 
@@ -63,30 +63,34 @@ class RaySegments:
         return torch.linalg.vector_norm((self.p1 - self.p0).double(), dim=-1)
 
 
-def camera_frames(Ks: torch.Tensor, viewmats: torch.Tensor) -> tuple[torch.Tensor, ...]:
+def camera_frames(Ks: torch.Tensor, viewmats: torch.Tensor, *, checks=()) -> tuple[torch.Tensor, ...]:
     """``K^-1 [V,3,3]``, ``R_c2w [V,3,3]``, ``t_c2w [V,3]`` in float32, inverted in float64.
 
-    Raises ValueError naming the argument when a matrix is singular.
+    Raises ValueError naming the argument when a matrix is not finite or singular. ``checks``: more
+    ``check_device_values`` pairs of the caller, reported first; all are read back in one host sync.
     """
     k64, w64 = Ks.double(), viewmats.double()
-    k_det = torch.linalg.det(k64)
-    if bool((k_det.abs() < 1e-12).any()):
-        raise ValueError(f"Ks: expected invertible intrinsics, got determinant(s) {k_det.tolist()}")
-    w_det = torch.linalg.det(w64)
-    if bool((w_det.abs() < 1e-12).any()):
-        raise ValueError(f"viewmats: expected invertible world-to-camera matrices, got determinant(s) "
-                         f"{w_det.tolist()}")
+    k_det, w_det = torch.linalg.det(k64), torch.linalg.det(w64)
+    check_device_values([
+        *checks,
+        finite_check("Ks", Ks),
+        finite_check("viewmats", viewmats),
+        ((k_det.abs() >= 1e-12).all(), lambda: f"Ks: expected invertible intrinsics, got determinant(s) {k_det.tolist()}"),
+        ((w_det.abs() >= 1e-12).all(), lambda: "viewmats: expected invertible world-to-camera matrices, got "
+                                               f"determinant(s) {w_det.tolist()}"),
+    ])
     c2w = torch.linalg.inv(w64)
     return (torch.linalg.inv(k64).float().contiguous(), c2w[:, :3, :3].float().contiguous(),
             c2w[:, :3, 3].float().contiguous())
 
 
 def _check_inputs(depth, mask, Ks, viewmats, kappa_rel, kappa_abs, near_min):
+    """Shapes, dtypes, devices and the scalars (host only); the values are checked on the device after."""
     dims: dict[str, int] = {}
-    check_tensor("depth", depth, ("V", "H", "W"), dims=dims, dtype=torch.float32, finite=True)
+    check_tensor("depth", depth, ("V", "H", "W"), dims=dims, dtype=torch.float32)
     check_tensor("mask", mask, ("V", "H", "W"), dims=dims, dtype=torch.bool)
-    check_tensor("Ks", Ks, ("V", 3, 3), dims=dims, dtype=(torch.float32, torch.float64), finite=True)
-    check_tensor("viewmats", viewmats, ("V", 4, 4), dims=dims, dtype=(torch.float32, torch.float64), finite=True)
+    check_tensor("Ks", Ks, ("V", 3, 3), dims=dims, dtype=(torch.float32, torch.float64))
+    check_tensor("viewmats", viewmats, ("V", 4, 4), dims=dims, dtype=(torch.float32, torch.float64))
     check_same_device(depth=depth, mask=mask, Ks=Ks, viewmats=viewmats)
     kappa_rel = check_finite_float("kappa_rel", kappa_rel, minimum=0.0)
     kappa_abs = check_finite_float("kappa_abs", kappa_abs, minimum=0.0)
@@ -128,14 +132,14 @@ def lift_segments(
 
     device = depth.device
     depth, mask = depth.contiguous(), mask.contiguous()
-    k_inv, rot, trans = camera_frames(Ks, viewmats)
+    k_inv, rot, trans = camera_frames(Ks, viewmats, checks=[finite_check("depth", depth)])
     n = depth.numel()
     flags = torch.zeros(max(n, 1), dtype=torch.int32, device=device)
     slots = torch.zeros_like(flags)
     with stream_scope(device):
         k.lift_flag_launch(wp_view(depth), wp_view(mask), near_min, wp_view(flags))
         k.lift_scan(wp_view(flags), wp_view(slots))
-    count = int(slots[-1].item() + flags[-1].item())
+    count = int((slots[-1] + flags[-1]).item())  # exclusive scan + last flag, one host read
     out = _empty_outputs(count, device)
     if count:
         with stream_scope(device):

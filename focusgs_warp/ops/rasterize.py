@@ -21,7 +21,8 @@ from enum import Enum
 
 import torch
 
-from focusgs_warp.checks import check_finite_float, check_positive_int, check_same_device, check_tensor
+from focusgs_warp.checks import (check_device_values, check_finite_float, check_positive_int, check_same_device,
+                                 check_tensor, finite_check)
 
 __all__ = ["RasterOutput", "TileTest", "rasterize"]
 
@@ -204,20 +205,15 @@ def _check_values(args: dict) -> None:
     t = args
     rot = t["viewmats"][:, :3, :3]
     det = (rot[:, 0] * torch.linalg.cross(rot[:, 1], rot[:, 2])).sum(-1)
-    checks = [torch.isfinite(x).all() for x in t.values()] + [
+    domain = [
         (t["quats"].square().sum(-1) > 0).all(),
         ((t["opacities"] >= 0) & (t["opacities"] <= 1)).all(),
         (t["scales"] >= 0).all(),
         ((t["Ks"][:, 0, 0] > 0) & (t["Ks"][:, 1, 1] > 0)).all(),
         (det.abs() > 1e-6).all(),  # a rotation has |det| = 1
     ]
-    ok = torch.stack(checks).tolist()
-    for name, good in zip(t, ok):
-        if not good:
-            raise ValueError(f"{name}: contains NaN or inf values")
-    for name, good in zip(_DOMAIN, ok[len(t):]):
-        if not good:
-            raise ValueError(f"{name}: contains {_DOMAIN[name]}")
+    check_device_values([finite_check(name, x) for name, x in t.items()]
+                        + [(good, f"{name}: contains {_DOMAIN[name]}") for name, good in zip(_DOMAIN, domain)])
 
 
 def _far_plane(far_plane, near: float) -> float:

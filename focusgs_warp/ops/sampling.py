@@ -22,6 +22,7 @@ says so in ``used_fallback``. With no usable fallback an empty input raises Valu
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -121,8 +122,9 @@ def sample_queries(
             raise ValueError("segments: every length must be finite")
         lengths = torch.ones_like(lengths)
     cdf = torch.cumsum(lengths, 0)
-    if not bool(torch.isfinite(cdf[-1])) or float(cdf[-1]) <= 0.0:
-        raise ValueError(f"segments: total length must be finite and > 0, got {float(cdf[-1])}")
+    total = float(cdf[-1])  # one host read
+    if not math.isfinite(total) or total <= 0.0:
+        raise ValueError(f"segments: total length must be finite and > 0, got {total}")
     positions = torch.empty(n_queries, 3, dtype=torch.float32, device=device)
     segment_index = torch.empty(n_queries, dtype=torch.int32, device=device)
     t = torch.empty(n_queries, dtype=torch.float32, device=device)

@@ -99,12 +99,17 @@ def test_bad_input():
     nan_depth = depth.clone()
     nan_depth[1, 2, 3] = float("nan")
     cases = [
-        ((nan_depth, mask, Ks, viewmats), {}, ValueError, "depth"),
+        ((nan_depth, mask, Ks, viewmats), {}, ValueError, "depth: contains NaN or inf"),
         ((depth, mask.float(), Ks, viewmats), {}, TypeError, "mask"),
         ((depth, mask[:1], Ks, viewmats), {}, ValueError, "mask"),
         ((depth, mask, Ks[:1], viewmats), {}, ValueError, "Ks"),
         ((depth, mask, Ks, viewmats[:, :3]), {}, ValueError, "viewmats"),
-        ((depth, mask, torch.zeros_like(Ks), viewmats), {}, ValueError, "Ks"),
+        ((depth, mask, torch.zeros_like(Ks), viewmats), {}, ValueError, "Ks: expected invertible"),
+        ((depth, mask, Ks, viewmats * torch.tensor([1.0, 1.0, 0.0, 1.0])[:, None]), {}, ValueError,
+         "viewmats: expected invertible"),
+        ((depth, mask, Ks.clone().index_fill_(1, torch.tensor([0]), float("inf")), viewmats), {}, ValueError,
+         "Ks: contains NaN or inf"),
+        ((nan_depth, mask, torch.zeros_like(Ks), viewmats), {}, ValueError, "depth: contains NaN"),  # depth first
         ((depth, mask, Ks, viewmats), {"kappa_rel": -0.1}, ValueError, "kappa_rel"),
         ((depth, mask, Ks, viewmats), {"kappa_rel": 0.0, "kappa_abs": 0.0}, ValueError, "kappa"),
         ((depth, mask, Ks, viewmats), {"near_min": 0.0}, ValueError, "near_min"),
