@@ -13,7 +13,8 @@ sample:
   one per kernel launch, roughly; inside "completion" split by block part (self-context, attention, FFN,
   compensation; what is left under "completion" is the query embedding, norms and glue);
 - Warp launches (``wp.launch``);
-- syncs: operators that read a device value back to the host (``_local_scalar_dense``, ``nonzero``, ...).
+- syncs: operators that read a device value back to the host (``_local_scalar_dense``, ``nonzero``, ...), and
+  Warp arrays read back with ``.numpy()`` (counts and flags of the sparse grid build).
 
 Timings are not printed on purpose: a CPU time says nothing about a GPU's.
 """
@@ -115,7 +116,13 @@ def profile_row(row: str, scale: str, height: int, width: int, weights_dir: str,
         counter.warp[counter.stage] += 1
         return launch(kernel, *args, **kwargs)
 
+    def counted_numpy(array):  # a Warp array read back to the host (a count, an overflow flag): a sync on CUDA
+        counter.syncs[counter.stage] += 1
+        counter.sync_names[counter.stage]["wp.array.numpy"] += 1
+        return numpy(array)
+
     wp.launch = counted_launch
+    numpy, wp.array.numpy = wp.array.numpy, counted_numpy
     try:
         with counter, torch.no_grad():
             recon = model(sample, stage=counter.at)
@@ -133,7 +140,7 @@ def profile_row(row: str, scale: str, height: int, width: int, weights_dir: str,
         train = {k: dict(ops=counter.ops[k], warp=counter.warp[k], syncs=counter.syncs[k],
                          sync_ops=dict(counter.sync_names[k])) for k in list(counter.ops)}
     finally:
-        wp.launch = launch
+        wp.launch, wp.array.numpy = launch, numpy
     return dict(row=row, scale=scale, resolution=[height, width], overrides=list(overrides), inference=inference,
                 train_sample=train)
 
