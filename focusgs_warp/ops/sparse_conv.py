@@ -129,7 +129,9 @@ def build_voxel_geometry(
 
     from focusgs_warp.kernels import sparse_grid as sg
 
-    check_tensor("positions", positions, ("Q", 3), dtype=_FLOATS, finite=True)
+    # No finiteness check here (a host sync per build, one per completion block): NaN / inf rows fail voxelize's
+    # range test, whose count is read anyway, and only then is the message told apart.
+    check_tensor("positions", positions, ("Q", 3), dtype=_FLOATS)
     voxel_size = check_finite_float("voxel_size", voxel_size, minimum=0.0, strict=True)
     origin = _check_origin(origin)
     if not isinstance(kernel_sizes, Sequence):
@@ -140,6 +142,8 @@ def build_voxel_geometry(
         pos = wp_view(positions.to(torch.float64), wp.vec3d)
         _coords, keys, bad = sg.voxelize(pos, origin=origin, voxel_size=voxel_size)
         if bad:
+            if not bool(torch.isfinite(positions).all()):
+                raise ValueError("positions: contains NaN or inf values")
             raise ValueError(
                 f"positions: {bad} of {positions.shape[0]} points fall outside the voxel coordinate range "
                 f"[{sg.COORD_MIN}, {sg.COORD_MAX}] per axis for voxel_size={voxel_size} and origin={origin}"

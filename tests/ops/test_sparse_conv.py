@@ -242,8 +242,11 @@ def test_bad_inputs_raise_clear_errors(device):
         build_voxel_geometry(pos[:, :2], voxel_size=0.1)
     with pytest.raises(TypeError, match="positions"):
         build_voxel_geometry(pos.long(), voxel_size=0.1)
-    with pytest.raises(ValueError, match="positions"):
-        build_voxel_geometry(torch.full((2, 3), float("nan"), device=device), voxel_size=0.1)
+    for bad in (float("nan"), float("inf"), -float("inf")):  # told apart from the range error
+        nonfinite = pos.clone()
+        nonfinite[3, 1] = bad
+        with pytest.raises(ValueError, match="positions: contains NaN or inf values"):
+            build_voxel_geometry(nonfinite, voxel_size=0.1)
     with pytest.raises(ValueError, match="voxel_size"):
         build_voxel_geometry(pos, voxel_size=0.0)
     with pytest.raises(ValueError, match="origin"):
