@@ -75,10 +75,11 @@ class Objective:
     def __call__(self, model, sample: Sample):
         recon = model(sample)
         terms = self.terms(model, recon, sample)
-        scalars = {k: float(v.detach()) for k, v in terms.items()}
-        scalars.update({f"count_{k}": float(n) for k, n in recon.counts().items()})
+        logged = {k: v.detach().float().reshape(()) for k, v in terms.items()}
         if recon.mask is not None:
-            scalars["mask_fraction"] = float(recon.mask.float().mean())
+            logged["mask_fraction"] = recon.mask.float().mean()
+        scalars = dict(zip(logged, torch.stack(list(logged.values())).tolist()))  # one host read, not one per term
+        scalars.update({f"count_{k}": float(n) for k, n in recon.counts().items()})
         return terms["total"], scalars
 
     def terms(self, model, recon, sample: Sample) -> dict[str, torch.Tensor]:
