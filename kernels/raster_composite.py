@@ -96,6 +96,17 @@ def raster_offset_and_sigma(m: Any, c: Any, px: Any, py: Any):
     return wp.vector(dx, dy, raster_sigma(c, dx, dy))
 
 
+@wp.func
+def raster_tile_view_base(tiles: RasterTiles, start: int, end: int) -> int:
+    """``view * N`` of the tile's pairs (pair = view * N + n, and every pair of a tile comes from its image's one
+    view): ``n = pair - base`` in the loops, not a per-step integer modulo."""
+    base = int(0)
+    if start < end:
+        first = tiles.pair_ids[start]
+        base = first - first % tiles.grid.n_gaussians
+    return base
+
+
 @wp.kernel
 def raster_composite_fwd(
     tiles: RasterTiles,
@@ -120,9 +131,12 @@ def raster_composite_fwd(
     rgb = wp.vector(zero, zero, zero)
     d = zero
     last = int(-1)
-    for j in range(tiles.tile_start[slot], tiles.tile_end[slot]):
+    start = tiles.tile_start[slot]
+    end = tiles.tile_end[slot]
+    base = raster_tile_view_base(tiles, start, end)
+    for j in range(start, end):
         pair = tiles.pair_ids[j]
-        n = pair % tiles.grid.n_gaussians
+        n = pair - base
         sigma = raster_offset_and_sigma(splats.means2d[pair], splats.conics[pair], px, py)[2]
         if sigma < zero:
             continue
@@ -235,11 +249,12 @@ def raster_composite_bwd(
     acc_d = zero
     start = tiles.tile_start[slot]
     top = tile_last[slot]
+    base = raster_tile_view_base(tiles, start, top + 1)
     # uniform over the tile: every thread runs every step so warp shuffles see all 32 lanes
     for step in range(top - start + 1):
         j = top - step
         pair = tiles.pair_ids[j]
-        n = pair % tiles.grid.n_gaussians
+        n = pair - base
         c = splats.conics[pair]
         off = raster_offset_and_sigma(splats.means2d[pair], c, px, py)
         vis = wp.exp(-off[2])
