@@ -39,14 +39,14 @@ def print_table(rows: Sequence[dict], columns: Sequence[str]) -> str:
     return text
 
 
-def write_json(path: str, payload: dict) -> None:
+def write_json(path: str, payload: dict | list, *, indent: int = 2) -> None:
     """Write ``payload`` as JSON atomically (temp file in the same folder, then rename)."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".json")
     try:
         with writing(path), os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
+            json.dump(payload, f, indent=indent)
         os.chmod(tmp, umask_mode(0o666))  # mkstemp creates 0600
         os.replace(tmp, path)
     except BaseException:

@@ -29,6 +29,7 @@ from focusgs_warp.eval.metrics import psnr  # noqa: E402
 from focusgs_warp.model import deformable_attention as da  # noqa: E402
 from focusgs_warp.model.decoder import render  # noqa: E402
 from focusgs_warp.precision import autocast  # noqa: E402
+from focusgs_warp.report import write_json  # noqa: E402
 from focusgs_warp.restore import model_from_checkpoint  # noqa: E402
 
 
@@ -69,8 +70,7 @@ def main() -> int:
         result[name] = row
         print(name, json.dumps(row))
     if a.out:
-        with open(a.out, "w") as f:
-            json.dump(result, f, indent=1)
+        write_json(a.out, result, indent=1)
     return 0
 
 

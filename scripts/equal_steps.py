@@ -23,6 +23,7 @@ ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, ROOT)
 
 from focusgs_warp.train.checkpoint import list_checkpoints  # noqa: E402
+from focusgs_warp.report import write_json  # noqa: E402
 
 
 def checkpoint_steps(folder: str) -> dict[int, str]:
@@ -57,10 +58,7 @@ def main(argv=None) -> int:
                             "--device", args.device, "--out", out], cwd=ROOT, check=True)
             with open(out) as f:
                 result["rows"][row] = json.load(f)
-    tmp_out = args.out + ".tmp"
-    with open(tmp_out, "w") as f:
-        json.dump(result, f, indent=1)
-    os.replace(tmp_out, args.out)
+    write_json(args.out, result, indent=1)
     for row, e in result["rows"].items():
         print(f"step {step} {row}: all {e['all']['psnr']:.2f} novel {e['novel']['psnr']:.2f} "
               f"input {e['input']['psnr']:.2f}")

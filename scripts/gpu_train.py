@@ -132,8 +132,9 @@ def main() -> int:
     summary["train_log"] = logged[-40:]
     if a.log:
         shutil.copy(log, os.path.join(a.out, "train.log"))
-    with open(os.path.join(a.out, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
+    from focusgs_warp.report import write_json
+
+    write_json(os.path.join(a.out, "summary.json"), summary, indent=1)
     print(json.dumps(summary, indent=1))
     return 0
 

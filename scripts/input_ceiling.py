@@ -19,7 +19,6 @@ target views, rendered with the project's rasterizer:
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -31,6 +30,7 @@ from focusgs_warp.data.dataset import BenchmarkDataset  # noqa: E402
 from focusgs_warp.eval.metrics import psnr  # noqa: E402
 from focusgs_warp.geometry import pixel_rays  # noqa: E402
 from focusgs_warp.ops.rasterize import rasterize  # noqa: E402
+from focusgs_warp.report import write_json  # noqa: E402
 
 ALPHA_CAP = 0.99
 
@@ -108,8 +108,7 @@ def main(argv=None) -> int:
             for k in ("init", "fit_inputs", "fit_all")}
     print("mean: " + "  ".join(f"{k} {mean[k]['input']:.2f}/{mean[k]['novel']:.2f}" for k in mean))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"args": vars(args), "bins": rows, "mean": mean}, f, indent=1)
+        write_json(args.out, {"args": vars(args), "bins": rows, "mean": mean}, indent=1)
     return 0
 
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
-import json
 import os
 import sys
 import tempfile
@@ -39,6 +38,7 @@ import warp as wp  # noqa: E402
 from focusgs_warp.bench.model import model_config, synthetic_sample  # noqa: E402
 from focusgs_warp.model.decoder import render  # noqa: E402
 from focusgs_warp.model.focusgs import FocusGS  # noqa: E402
+from focusgs_warp.report import write_json  # noqa: E402
 from focusgs_warp.train.losses import FocusGSLoss, LossConfig  # noqa: E402
 from focusgs_warp.train.objective import Objective  # noqa: E402
 
@@ -170,8 +170,7 @@ def main(argv=None) -> int:
                     ops = ", ".join(f"{k} {v}" for k, v in sorted(c["sync_ops"].items()))
                     print(f"| {part}: {stage} | {c['ops']} | {c['warp']} | {c['syncs']} | {ops} |")
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(results, f, indent=1)
+        write_json(args.out, results, indent=1)
     return 0
 
 

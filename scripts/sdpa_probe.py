@@ -15,7 +15,6 @@ attention matrix would exceed ``--math-limit-gb``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -30,6 +29,7 @@ from focusgs_warp.bench.model import model_config, synthetic_sample  # noqa: E40
 from focusgs_warp.bench.timing import time_median_ms  # noqa: E402
 from focusgs_warp.model.focusgs import FocusGS  # noqa: E402
 from focusgs_warp.precision import autocast  # noqa: E402
+from focusgs_warp.report import write_json  # noqa: E402
 
 
 def record_calls(model, sample, precision: str) -> list[dict]:
@@ -114,9 +114,8 @@ def main(argv=None) -> int:
                   f"{r['efficient_attention']} | {r['cudnn_attention']} | {r['math']} | {r['default']} |", flush=True)
             del call
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(dict(row=args.row, scale=args.scale, resolution=[height, width], device=str(device),
-                           rows=rows), f, indent=1)
+        write_json(args.out, dict(row=args.row, scale=args.scale, resolution=[height, width], device=str(device),
+                                  rows=rows), indent=1)
     return 0
 
 

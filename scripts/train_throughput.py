@@ -21,6 +21,7 @@ from focusgs_warp.bench.model import synthetic_sample
 from focusgs_warp.configs import SCALES
 from focusgs_warp.model.focusgs import FocusGS
 from focusgs_warp.presets import run_preset
+from focusgs_warp.report import write_json
 from focusgs_warp.train.cli_train import make_loss_fn
 from focusgs_warp.train.losses import FocusGSLoss, LossConfig
 from focusgs_warp.train.objective import Objective
@@ -60,6 +61,5 @@ if info.rank == 0:
                "peak_memory_gib_rank0": torch.cuda.max_memory_allocated(info.device) / 2**30 if cuda else None,
                "loss_first": rows[0]["train/loss"], "loss_last": rows[-1]["train/loss"]}
     print(json.dumps(summary, indent=1))
-    with open(os.path.join(out, f"train_throughput{'_' + args.tag if args.tag else ''}.json"), "w") as f:
-        json.dump(summary, f, indent=1)
+    write_json(os.path.join(out, f"train_throughput{'_' + args.tag if args.tag else ''}.json"), summary, indent=1)
 cleanup()

@@ -31,6 +31,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
 from focusgs_warp.bench.model import model_config  # noqa: E402
 from focusgs_warp.bench.timing import synchronize, time_median_ms  # noqa: E402
 from focusgs_warp.model.pixel_branch import MultiViewUNet  # noqa: E402
+from focusgs_warp.report import write_json  # noqa: E402
 
 
 def main() -> None:
@@ -116,8 +117,7 @@ def main() -> None:
             row["error"] = f"{type(e).__name__}: {str(e)[:300]}"
         result["rows"].append(row)
         print(json.dumps(row), flush=True)
-        with open(a.out, "w") as f:  # after every variant: a run cut off by its time limit keeps what it measured
-            json.dump(result, f, indent=1)
+        write_json(a.out, result, indent=1)  # after every variant: a run cut off by its time limit keeps what it measured
         del net, fn
         if cuda:
             torch.cuda.empty_cache()
