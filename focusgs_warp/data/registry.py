@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 
 from torch.utils.data import Dataset
@@ -92,7 +91,7 @@ def at_root(cfg: DataConfig, root: str) -> DataConfig:
     kind = cfg.kind
     if kind is DataKind.ONLINE and any(os.path.isfile(os.path.join(root, s, "manifest.json")) for s in SPLITS):
         kind = DataKind.SYNTHETIC
-    return dataclasses.replace(cfg, root=root, kind=kind)
+    return replace(cfg, root=root, kind=kind)
 
 
 def _existing_root(cfg: DataConfig) -> str:
