@@ -342,10 +342,12 @@ def table_capacity(count: int, *, max_load: float = 0.5) -> int:
     return 1 << (need - 1).bit_length()
 
 
-def hash_table_build(keys: wp.array, values: wp.array, *, capacity: int) -> SparseHashTable:
+def hash_table_build(keys: wp.array, values: wp.array, *, capacity: int, check_overflow: bool = True) -> SparseHashTable:
     """Table of ``capacity`` (a power of two) slots holding ``keys[i] -> values[i]`` (keys distinct, >= 0).
 
-    Raises RuntimeError if the table overflows (more keys than slots).
+    Raises RuntimeError if the table overflows (more keys than slots), found by one host read of the overflow
+    count. ``check_overflow=False`` skips that read where overflow cannot happen: distinct keys no more than
+    ``capacity`` (each insert probes every slot), e.g. ``capacity=table_capacity(len(keys))``.
     """
     if capacity <= 0 or capacity & (capacity - 1):
         raise ValueError(f"capacity: expected a positive power of two, got {capacity}")
@@ -355,7 +357,7 @@ def hash_table_build(keys: wp.array, values: wp.array, *, capacity: int) -> Spar
     overflow = wp.zeros(1, dtype=wp.int32, device=device)
     if keys.shape[0]:
         sparse_hash_insert_launch(keys, values, table, overflow)
-        if int(overflow.numpy()[0]):
+        if check_overflow and int(overflow.numpy()[0]):
             raise RuntimeError(f"hash table overflow: {keys.shape[0]} keys do not fit {capacity} slots")
     return table
 
@@ -367,15 +369,23 @@ def hash_table_lookup(table: SparseHashTable, keys: wp.array) -> wp.array:
     return out
 
 
-def voxelize(positions: wp.array, *, origin, voxel_size: float) -> tuple[wp.array, wp.array, int]:
-    """Voxel coords (vec3i), keys (int64) and the number of out-of-range rows of ``positions`` [Q] vec3d."""
+def voxelize_unread(positions: wp.array, *, origin, voxel_size: float) -> tuple[wp.array, wp.array, wp.array]:
+    """:func:`voxelize` without the host read: the out-of-range count stays a device array ``[1]`` int32
+    (hand it to :func:`unique_voxels` as ``out_of_range`` to read it with the voxel count)."""
     device = positions.device
     q = positions.shape[0]
     coords = wp.empty(q, dtype=wp.vec3i, device=device)
     keys = wp.empty(q, dtype=wp.int64, device=device)
     bad = wp.zeros(1, dtype=wp.int32, device=device)
-    sparse_voxelize_launch(positions, origin, voxel_size, coords, keys, bad)
-    return coords, keys, int(bad.numpy()[0]) if q else 0
+    if q:
+        sparse_voxelize_launch(positions, origin, voxel_size, coords, keys, bad)
+    return coords, keys, bad
+
+
+def voxelize(positions: wp.array, *, origin, voxel_size: float) -> tuple[wp.array, wp.array, int]:
+    """Voxel coords (vec3i), keys (int64) and the number of out-of-range rows of ``positions`` [Q] vec3d."""
+    coords, keys, bad = voxelize_unread(positions, origin=origin, voxel_size=voxel_size)
+    return coords, keys, int(bad.numpy()[0]) if positions.shape[0] else 0
 
 
 def pack_coords(coords: wp.array) -> tuple[wp.array, int]:
@@ -399,14 +409,20 @@ class UniqueVoxels:
     voxel_start: wp.array
     sorted_rows: wp.array
     row_to_voxel: wp.array
+    out_of_range: int = 0
 
     @property
     def num_voxels(self) -> int:
         return self.keys.shape[0]
 
 
-def unique_voxels(keys: wp.array) -> UniqueVoxels:
-    """Deterministic dedupe of valid (>= 0) int64 keys [Q] by a stable radix sort; one host sync for M."""
+def unique_voxels(keys: wp.array, *, out_of_range: wp.array | None = None) -> UniqueVoxels:
+    """Deterministic dedupe of valid (>= 0) int64 keys [Q] by a stable radix sort; one host sync for M.
+
+    ``out_of_range`` (optional, a device ``[1]`` int32 count from :func:`voxelize_unread`) is read in the same
+    sync and returned as ``UniqueVoxels.out_of_range``; where it is > 0 the keys held invalid (-1) rows, which
+    form a voxel of their own, so the caller must raise before using the result.
+    """
     device = keys.device
     q = keys.shape[0]
     if q == 0:
@@ -423,10 +439,17 @@ def unique_voxels(keys: wp.array) -> UniqueVoxels:
     rank = wp.empty(q, dtype=wp.int32, device=device)
     sparse_mark_heads_launch(sorted_keys, heads)
     wp.utils.array_scan(heads, rank, inclusive=True)
-    m = int(rank[q - 1:q].numpy()[0])
+    if out_of_range is None:
+        m, bad = int(rank[q - 1:q].numpy()[0]), 0
+    else:  # both counts in one read
+        counts = wp.empty(2, dtype=wp.int32, device=device)
+        wp.copy(counts, rank, dest_offset=0, src_offset=q - 1, count=1)
+        wp.copy(counts, out_of_range, dest_offset=1, src_offset=0, count=1)
+        m, bad = (int(v) for v in counts.numpy())
     out = UniqueVoxels(wp.empty(m, dtype=wp.int64, device=device), wp.empty(m, dtype=wp.vec3i, device=device),
                        wp.empty(m + 1, dtype=wp.int32, device=device), wp.clone(sorted_rows),
                        wp.empty(q, dtype=wp.int32, device=device))
+    out.out_of_range = bad
     sparse_unique_scatter_launch(sorted_keys, sorted_rows, rank, out.keys, out.coords, out.voxel_start,
                                  out.row_to_voxel)
     return out

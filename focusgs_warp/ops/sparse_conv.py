@@ -140,18 +140,20 @@ def build_voxel_geometry(
     init()
     with stream_scope(positions.device):
         pos = wp_view(positions.to(torch.float64), wp.vec3d)
-        _coords, keys, bad = sg.voxelize(pos, origin=origin, voxel_size=voxel_size)
-        if bad:
+        # One host read per build: the out-of-range count travels with the voxel count M.
+        _coords, keys, bad = sg.voxelize_unread(pos, origin=origin, voxel_size=voxel_size)
+        uniq = sg.unique_voxels(keys, out_of_range=bad)
+        if uniq.out_of_range:
             if not bool(torch.isfinite(positions).all()):
                 raise ValueError("positions: contains NaN or inf values")
             raise ValueError(
-                f"positions: {bad} of {positions.shape[0]} points fall outside the voxel coordinate range "
-                f"[{sg.COORD_MIN}, {sg.COORD_MAX}] per axis for voxel_size={voxel_size} and origin={origin}"
+                f"positions: {uniq.out_of_range} of {positions.shape[0]} points fall outside the voxel coordinate "
+                f"range [{sg.COORD_MIN}, {sg.COORD_MAX}] per axis for voxel_size={voxel_size} and origin={origin}"
             )
-        uniq = sg.unique_voxels(keys)
         m = uniq.num_voxels
         ids = wp_view(torch.arange(m, dtype=torch.int32, device=positions.device))
-        table = sg.hash_table_build(uniq.keys, ids, capacity=sg.table_capacity(m))
+        # M distinct keys in >= 2M slots cannot overflow: no read of the overflow count.
+        table = sg.hash_table_build(uniq.keys, ids, capacity=sg.table_capacity(m), check_overflow=False)
         start = torch_view(uniq.voxel_start)
         geometry = VoxelGeometry(
             voxel_size=voxel_size,

@@ -98,6 +98,34 @@ def test_voxelize_flags_out_of_range(wdev):
     assert bad == 2 and keys.numpy()[0] >= 0
 
 
+def test_unique_voxels_reads_out_of_range_with_the_voxel_count(wdev):
+    """voxelize_unread + unique_voxels(out_of_range=...) give voxelize's count and, without bad rows, the same
+    voxels as unique_voxels alone."""
+    pos = np.array([[0.5, 0.0, 0.0], [2.0e6, 0.0, 0.0], [0.0, np.nan, 0.0], [3.2, 1.0, -4.0], [0.7, 0.2, 0.1]])
+    _coords, keys, bad = sg.voxelize_unread(wp.array(pos, dtype=wp.vec3d, device=wdev), origin=(0, 0, 0),
+                                           voxel_size=1.0)
+    assert sg.unique_voxels(keys, out_of_range=bad).out_of_range == 2
+    good = pos[[0, 3, 4]]
+    _coords, keys, bad = sg.voxelize_unread(wp.array(good, dtype=wp.vec3d, device=wdev), origin=(0, 0, 0),
+                                           voxel_size=1.0)
+    uniq = sg.unique_voxels(keys, out_of_range=bad)
+    assert uniq.out_of_range == 0 and uniq.num_voxels == 2
+    np.testing.assert_array_equal(uniq.coords.numpy(), np.unique(np.floor(good).astype(np.int32), axis=0))
+
+
+def test_hash_table_unchecked_at_table_capacity_finds_every_key(wdev):
+    """check_overflow=False (no host read) at table_capacity(M): every stored key is found, absent keys are not."""
+    rng = np.random.default_rng(5)
+    keys = np.unique(rng.integers(0, 1 << 40, size=3000))
+    values = np.arange(len(keys), dtype=np.int32)
+    table = sg.hash_table_build(wp.array(keys, dtype=wp.int64, device=wdev), wp.array(values, device=wdev),
+                                capacity=sg.table_capacity(len(keys)), check_overflow=False)
+    found = sg.hash_table_lookup(table, wp.array(keys, dtype=wp.int64, device=wdev)).numpy()
+    np.testing.assert_array_equal(found, values)
+    absent = np.setdiff1d(rng.integers(0, 1 << 40, size=500), keys)
+    assert (sg.hash_table_lookup(table, wp.array(absent, dtype=wp.int64, device=wdev)).numpy() == -1).all()
+
+
 def test_unique_voxels_matches_numpy_unique(wdev):
     """Unique voxels, point -> voxel map and CSR groups equal np.unique's, in key order."""
     rng = np.random.default_rng(3)
