@@ -4,12 +4,13 @@
 # usage: bash scripts/gpu/train_two.sh STEPS MINUTES [ROW_A ROW_B]   (ROW_A's weights come back for the demo)
 # Sends back 8 files: ROW_A/{compare.png, summary.json, weights parts x3}, ROW_B/{compare.png, summary.json},
 # equal_steps.json. `bash scripts/gpu/train_two.sh 2500 7` trains FocusGS and the pixel baseline.
-# EXTRA_A="key=value ..." adds config overrides to ROW_A only (e.g. model.completion.attention.sampler=warp).
+# EXTRA_A="key=value ..." adds config overrides to ROW_A only (e.g. model.completion.attention.sampler=warp);
+# EXTRA="key=value ..." to both rows (e.g. model.pixel.rgb_skip=true).
 steps=${1:-2000}; minutes=${2:-7}; a=${3:-focusgs}; b=${4:-pixel_baseline}
 keep="trainer.checkpoint_every=100 trainer.keep_checkpoints=null"  # every 100 steps, for the equal-step eval
-python3 scripts/gpu_train.py --row $a --out $OUT/$a --minutes $minutes --bf16-check trainer.max_steps=$steps $keep ${EXTRA_A:-} \
+python3 scripts/gpu_train.py --row $a --out $OUT/$a --minutes $minutes --bf16-check trainer.max_steps=$steps $keep ${EXTRA:-} ${EXTRA_A:-} \
   > /tmp/$a.out 2>&1 &
-python3 scripts/gpu_train.py --row $b --out $OUT/$b --minutes $minutes --no-weights trainer.max_steps=$steps $keep \
+python3 scripts/gpu_train.py --row $b --out $OUT/$b --minutes $minutes --no-weights trainer.max_steps=$steps $keep ${EXTRA:-} \
   > /tmp/$b.out 2>&1 &
 wait
 tail -n 5 /tmp/$a.out /tmp/$b.out; tail -n 3 /tmp/focusgs_run/*.log
