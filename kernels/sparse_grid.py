@@ -448,8 +448,7 @@ def unique_voxels(keys: wp.array, *, out_of_range: wp.array | None = None) -> Un
         m, bad = (int(v) for v in counts.numpy())
     out = UniqueVoxels(wp.empty(m, dtype=wp.int64, device=device), wp.empty(m, dtype=wp.vec3i, device=device),
                        wp.empty(m + 1, dtype=wp.int32, device=device), wp.clone(sorted_rows),
-                       wp.empty(q, dtype=wp.int32, device=device))
-    out.out_of_range = bad
+                       wp.empty(q, dtype=wp.int32, device=device), out_of_range=bad)
     sparse_unique_scatter_launch(sorted_keys, sorted_rows, rank, out.keys, out.coords, out.voxel_start,
                                  out.row_to_voxel)
     return out

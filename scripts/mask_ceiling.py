@@ -31,7 +31,7 @@ sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..")
 
 from focusgs_warp.data.registry import open_dataset  # noqa: E402
 from focusgs_warp.model.decoder import render  # noqa: E402
-from focusgs_warp.model.query_sources import liftable, manifold_mask, rgb_edge_mask  # noqa: E402
+from focusgs_warp.model.query_sources import liftable_manifold, rgb_edge_mask  # noqa: E402
 from focusgs_warp.report import write_json  # noqa: E402
 from focusgs_warp.restore import model_from_checkpoint  # noqa: E402
 
@@ -98,8 +98,9 @@ def main(argv=None) -> int:
         raise ValueError(f"--samples: expected a positive count, got {a.samples}")
     model, cfg, ckpt = model_from_checkpoint(a.checkpoint, device=a.device)
     amb = cfg.model.ambiguity
+
     def geometric(variant):
-        return lambda sample: manifold_mask(sample.targets.depths, variant) & liftable(sample.targets.depths, variant)[1]
+        return lambda sample: liftable_manifold(sample.targets.depths, variant)
 
     def edges(k):
         return lambda sample: rgb_edge_mask(sample.targets.images, kernel_size=k)
@@ -108,7 +109,8 @@ def main(argv=None) -> int:
                 for s in scales for k in kernels] + [("rgb_edge", None, k, edges(k)) for k in kernels]
     test = open_dataset(cfg.data, "test")
     n = min(a.samples, len(test))
-    sums = {(m, s, k): [0.0, 0, 0.0, 0, 0.0] for m, s, k, _ in variants}  # in-sum, in-count, out-sum, out-count, oracle
+    # per mask: error sum and pixel count inside, the same outside, the error left by the oracle mask of its size
+    sums = {(m, s, k): (0.0, 0, 0.0, 0, 0.0) for m, s, k, _ in variants}
     for i in range(n):
         sample = test[i].to(a.device)
         with torch.no_grad():
@@ -116,15 +118,14 @@ def main(argv=None) -> int:
         err = (pred - sample.targets.images).square().mean(-1)  # [V, H, W]
         if sample.targets.depths is None:
             raise ValueError("the test split has no ground-truth target depth: no regions to score")
+        total = float(err.sum())
         for m, s, k, mask_of in variants:
             region = mask_of(sample)
-            acc = sums[(m, s, k)]
-            acc[0] += float(err[region].sum()); acc[1] += int(region.sum())
-            acc[2] += float(err[~region].sum()); acc[3] += int((~region).sum())
-            acc[4] += oracle_sum(err, float(region.float().mean()))
+            inside, n_in = float(err[region].sum()), int(region.sum())
+            this = (inside, n_in, total - inside, region.numel() - n_in, oracle_sum(err, n_in / region.numel()))
+            sums[(m, s, k)] = tuple(x + y for x, y in zip(sums[(m, s, k)], this))
         if i == 0 and a.png:
-            region = manifold_mask(sample.targets.depths, amb) & liftable(sample.targets.depths, amb)[1]
-            save_panel(a.png, sample, err, region)
+            save_panel(a.png, sample, err, liftable_manifold(sample.targets.depths, amb))
         print(f"sample {i + 1}/{n} done", flush=True)
     rows = []
     print(f"\n{os.path.basename(a.checkpoint)} (row {cfg.row}, step {ckpt.get('step')}), "

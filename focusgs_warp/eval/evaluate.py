@@ -36,7 +36,7 @@ from focusgs_warp.eval import metrics
 from focusgs_warp.eval.masks import mask_scores
 from focusgs_warp.model.decoder import render
 from focusgs_warp.model.gaussians import Gaussians
-from focusgs_warp.model.query_sources import VOLUME_SOURCES, liftable, manifold_mask, oracle_target
+from focusgs_warp.model.query_sources import VOLUME_SOURCES, liftable_manifold, oracle_target
 from focusgs_warp.precision import autocast
 from focusgs_warp.report import device_name
 
@@ -142,7 +142,7 @@ def _region_scores(config, recon, sample, pred) -> dict[str, float | None] | Non
     depth = sample.targets.depths
     if depth is None:
         return None
-    region = manifold_mask(depth, config.ambiguity) & liftable(depth, config.ambiguity)[1]
+    region = liftable_manifold(depth, config.ambiguity)
     err = (pred - sample.targets.images).square().mean(-1)
     psnr = lambda m: float(-10 * torch.log10(err[m].mean().clamp_min(1e-10))) if m.any() else None  # noqa: E731
     scores = {"fraction": float(region.float().mean()), "psnr_in": psnr(region), "psnr_out": psnr(~region),

@@ -129,6 +129,12 @@ def liftable(depth: torch.Tensor, amb) -> tuple[torch.Tensor, torch.Tensor]:
     return depth.clamp(lo, hi), (depth > lo) & (depth < hi)
 
 
+def liftable_manifold(depth: torch.Tensor, amb) -> torch.Tensor:
+    """The pixels [V, H, W] the query rule of ``amb`` lifts from ``depth``: O_d where the depth may be lifted
+    (the eval's ambiguity regions, from the targets' ground-truth depth)."""
+    return manifold_mask(depth, amb) & liftable(depth, amb)[1]
+
+
 def random_mask(like: torch.Tensor, *, density: float | None = None,
                 generator: torch.Generator | None = None) -> torch.Tensor:
     """Uniformly random mask with a fixed number of pixels per view.
@@ -348,6 +354,6 @@ def sample_anchors(config, recon, sample: Sample, generator) -> Anchors:
 
 __all__ = [
     "AmbiguityConfig", "Anchors", "HEAD_SOURCES", "MASKS", "MaskInputs", "QuerySource", "VOLUME_SOURCES",
-    "liftable", "manifold_mask", "mask_head", "mask_head_loss", "oracle_error_mask", "oracle_target",
+    "liftable", "liftable_manifold", "manifold_mask", "mask_head", "mask_head_loss", "oracle_error_mask", "oracle_target",
     "query_mask", "random_mask", "rgb_edge_mask", "sample_anchors",
 ]
