@@ -21,7 +21,7 @@ from focusgs_warp.data.registry import open_dataset
 from focusgs_warp.model.decoder import render
 from focusgs_warp.model.focusgs import FocusGS
 from focusgs_warp.presets import load_run_config
-from focusgs_warp.train.distributed import cleanup, setup_distributed
+from focusgs_warp.train.distributed import cleanup, exit_worker, setup_distributed
 from focusgs_warp.train.logging import normalize_image
 from focusgs_warp.train.losses import FocusGSLoss
 from focusgs_warp.train.objective import Objective
@@ -101,23 +101,31 @@ def main(args) -> int:
         return 0
     info = setup_distributed(cfg.trainer.device)
     try:
-        dataset = open_dataset(cfg.data, cfg.data.train_split)
-        model, init_seed = build_model(cfg)
-        loss = FocusGSLoss(cfg.loss)
-        objective = Objective(loss.to(info.device))
-        extra = {"init_seed": init_seed, **provenance(model, loss)}
-        trainer = Trainer(model, dataset, make_loss_fn(objective), cfg.trainer, collate_fn=list, preview_fn=preview,
-                          config_dict=to_dict(cfg), extra=extra, dist_info=info,
-                          migrate_config=migrate_run_config)
-        result = trainer.fit(resume=args.resume)
-        if result.interrupted:
-            name = signal.Signals(result.stop_signal).name
-            if info.rank == 0:
-                print(f"interrupted by {name} at step {result.step} of {cfg.trainer.max_steps}: saved "
-                      f"{result.checkpoint}; continue with --resume", file=sys.stderr)
-            return 128 + int(result.stop_signal)  # 143 (SIGTERM) / 130 (SIGINT): `train && eval` stops here
-        if info.rank == 0:
-            print(f"finished at step {result.step}; checkpoint: {result.checkpoint}")
+        code = _train(args, cfg, info)
     finally:
         cleanup()
+    if info.distributed:  # a torchrun worker leaves without interpreter finalization (exit_worker says why)
+        exit_worker(code)
+    return code
+
+
+def _train(args, cfg, info) -> int:
+    """Build the data, model and loss of ``cfg``, fit, and return the exit status (128 + signal if stopped)."""
+    dataset = open_dataset(cfg.data, cfg.data.train_split)
+    model, init_seed = build_model(cfg)
+    loss = FocusGSLoss(cfg.loss)
+    objective = Objective(loss.to(info.device))
+    extra = {"init_seed": init_seed, **provenance(model, loss)}
+    trainer = Trainer(model, dataset, make_loss_fn(objective), cfg.trainer, collate_fn=list, preview_fn=preview,
+                      config_dict=to_dict(cfg), extra=extra, dist_info=info,
+                      migrate_config=migrate_run_config)
+    result = trainer.fit(resume=args.resume)
+    if result.interrupted:
+        name = signal.Signals(result.stop_signal).name
+        if info.rank == 0:
+            print(f"interrupted by {name} at step {result.step} of {cfg.trainer.max_steps}: saved "
+                  f"{result.checkpoint}; continue with --resume", file=sys.stderr)
+        return 128 + int(result.stop_signal)  # 143 (SIGTERM) / 130 (SIGINT): `train && eval` stops here
+    if info.rank == 0:
+        print(f"finished at step {result.step}; checkpoint: {result.checkpoint}")
     return 0

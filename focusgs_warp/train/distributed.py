@@ -10,9 +10,12 @@ single process and no process group is created.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import NoReturn
 
 import torch
 import torch.distributed as dist
@@ -197,8 +200,28 @@ def cleanup() -> None:
         dist.destroy_process_group()
 
 
+def exit_worker(code: int) -> NoReturn:
+    """End a torchrun worker now with exit status ``code``, after flushing stdout, stderr and logging.
+
+    It skips the interpreter's finalization, on purpose: DistributedDataParallel keeps the Gloo process
+    group and its threads alive past ``destroy_process_group`` (pytorch/pytorch#107298; measured here: the
+    ``pt_gloo_runloop`` threads are still there after :func:`cleanup`), and when Python then tears down,
+    one of them now and then aborts the process ("terminate called without an active exception",
+    SIGABRT), so torchrun reports a failed run after every rank had finished and saved. Call it after
+    :func:`cleanup`, once everything that must reach the disk is written (checkpoints are written
+    atomically and closed before this).
+    """
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed or broken stream: nothing left to save
+            pass
+    os._exit(int(code))
+
+
 __all__ = [
-    "DistInfo", "all_gather_object", "all_reduce_any", "all_reduce_mean", "barrier", "cleanup", "get_rank",
-    "get_world_size", "is_distributed", "is_main_process", "parameter_checksum", "resolve_device",
+    "DistInfo", "all_gather_object", "all_reduce_any", "all_reduce_mean", "barrier", "cleanup", "exit_worker",
+    "get_rank", "get_world_size", "is_distributed", "is_main_process", "parameter_checksum", "resolve_device",
     "setup_distributed",
 ]

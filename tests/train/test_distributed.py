@@ -73,6 +73,23 @@ def test_parameter_checksum_sees_any_change():
     assert du.parameter_checksum(a)[0] == total
 
 
+def test_exit_worker_flushes_and_skips_finalization():
+    """exit_worker: the status given, buffered stdout and logging kept, atexit handlers (finalization) skipped."""
+    script = ("import atexit, logging, sys\n"
+              "from focusgs_warp.train import distributed as du\n"
+              "atexit.register(lambda: print('finalized', flush=True))\n"
+              "logging.basicConfig(stream=sys.stderr)\n"
+              "print('buffered', end='')\n"
+              "logging.getLogger('w').warning('logged')\n"
+              "du.exit_worker(3)\n"
+              "print('not reached')\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout to a pipe: block-buffered
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, env=env)
+    assert proc.returncode == 3, proc.stderr
+    assert proc.stdout == "buffered"  # lost without the flush; no "finalized": atexit skipped
+    assert "logged" in proc.stderr
+
+
 def test_two_gloo_ranks_keep_identical_parameters(tmp_path):
     """torchrun with 2 CPU ranks: different data shards and dropout, identical parameters after training."""
     env = {k: v for k, v in os.environ.items() if k not in _TORCHRUN_VARS}
@@ -133,6 +150,7 @@ def _worker(out_dir: str, device: str = "cpu") -> None:
                    "mean_of_rank": mean_of_rank, "step": result.step}, f)
     du.barrier()
     du.cleanup()
+    du.exit_worker(0)
 
 
 if __name__ == "__main__" and sys.argv[1:2] == ["--worker"]:
