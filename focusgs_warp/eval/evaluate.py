@@ -22,6 +22,9 @@ Protocol (Omni-Scene's, ``shared/reference/protocols_and_baselines.md`` 1.8-1.9)
   share of the rendered weight inside and outside (the sum of G_comp's compositing weights in G_final).
   None when the targets have no ground-truth depth (real data). Computed after the timings, with the mask
   diagnostics.
+- Holes (``coverage``): per view group (novel, input), the fraction of target pixels where the rendered
+  alpha is below 0.5 (the black background shows through: nothing covers a disocclusion) and the share of
+  the group's squared RGB error that sits in them, pooled over the pixels of a sample's views.
 """
 
 from __future__ import annotations
@@ -57,6 +60,8 @@ class EvalResult:
     """Mean recall / precision / IoU / fraction of the query mask against the oracle error mask, or None."""
     regions: dict[str, float | None] | None = None
     """Means of the per-sample region scores (module docstring), or None."""
+    coverage: dict[str, float | None] | None = None
+    """Means of the per-sample hole scores (module docstring), or None."""
     per_sample: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -85,6 +90,11 @@ class EvalResult:
             lines.append(f"Ambiguity regions at the targets (cover {f(r['fraction'])}): PSNR inside {f(r['psnr_in'], 2)}, "
                          f"outside {f(r['psnr_out'], 2)}; extra Gaussians' share of the rendered weight inside "
                          f"{f(r['extra_weight_in'])}, outside {f(r['extra_weight_out'])}")
+        if self.coverage is not None:
+            h = self.coverage
+            lines.append(f"Holes (rendered alpha < {HOLE_ALPHA}): novel views {f(h['holes_novel'])} of the pixels, "
+                         f"{f(h['hole_error_share_novel'])} of their squared error; input views "
+                         f"{f(h['holes_input'])}, {f(h['hole_error_share_input'])}")
         if self.lpips_note:
             lines.append(f"LPIPS: {self.lpips_note}")
         return "\n".join(lines)
@@ -129,12 +139,32 @@ def evaluate_sample(model, sample, *, lpips_fn=None, score_mask: bool = True, pr
         row[name] = _scores(pred[views], gt[views], lpips_fn) if views else None
         if row[name] is not None:
             row[name]["pcc"] = None if ref is None else float(metrics.pcc(out.depth[views], ref[views]))
+    row["coverage"] = _coverage(out.alpha, pred, gt, {"novel": novel, "input": inputs})
     views = sample.targets.count
     row["latency_ms"] = {"reconstruction": (t1 - t0) * 1e3, "render_per_view": (t2 - t1) * 1e3 / views,
                          "total": (t2 - t0) * 1e3}
     row["mask"] = _mask_scores(model, recon, sample) if score_mask else None
     row["regions"] = _region_scores(model.config, recon, sample, pred) if score_mask else None
     return row
+
+
+HOLE_ALPHA = 0.5
+"""A target pixel is a hole where the rendered alpha is below this."""
+
+
+def _coverage(alpha, pred, target, groups: dict[str, list[int]]) -> dict[str, float | None]:
+    """Per view group: the fraction of pixels that are holes and their share of the squared error (module docstring)."""
+    hole = alpha < HOLE_ALPHA
+    err = (pred - target).square().mean(-1)
+    out: dict[str, float | None] = {}
+    for name, views in groups.items():
+        out[f"holes_{name}"] = out[f"hole_error_share_{name}"] = None
+        if views:
+            h, e = hole[views], err[views]
+            total = float(e.sum())
+            out[f"holes_{name}"] = float(h.float().mean())
+            out[f"hole_error_share_{name}"] = float(e[h].sum()) / total if total > 0 else None
+    return out
 
 
 def _region_scores(config, recon, sample, pred) -> dict[str, float | None] | None:
@@ -201,5 +231,6 @@ def evaluate(model, samples, *, device, warmup: int = 2, lpips_fn=None, lpips_no
         lpips_note=lpips_note,
         mask=_mean_of(rows, "mask"),
         regions=_mean_of(rows, "regions"),
+        coverage=_mean_of(rows, "coverage"),
         per_sample=rows,
     )

@@ -120,6 +120,14 @@ def test_input_views_and_regions_match_an_independent_recount():
     assert regions["extra_weight_in"] == pytest.approx(w[region].mean(), abs=1e-4)
     assert regions["extra_weight_out"] == pytest.approx(w[~region].mean(), abs=1e-4)
     assert 0 < regions["extra_weight_in"] < alpha.numpy()[region].mean() + 1e-6
+    # holes: pixels of rendered alpha < 0.5 per view group, and their share of the group's squared error
+    hole = alpha.numpy() < 0.5
+    assert 0 < hole.mean() < 1
+    for name, flag in (("novel", True), ("input", False)):
+        views = [i for i, n in enumerate(sample.novel) if n == flag]
+        h, e = hole[views], err[views]
+        assert res["coverage"][f"holes_{name}"] == pytest.approx(h.mean(), abs=2 / h.size), name
+        assert res["coverage"][f"hole_error_share_{name}"] == pytest.approx(e[h].sum() / e.sum(), abs=1e-3), name
 
 
 def test_rows_without_extra_gaussians_report_no_weight_share():
