@@ -10,7 +10,9 @@ renders the test split with both checkpoints and scores, per novel image as ``fo
 mean over a sample's views, then over samples): the ``--holes`` row, the ``--filler`` row, and the ``--holes``
 row with its hole pixels replaced by the filler's render. The last is what filling the holes as well as the
 filler does would give, everything else kept: the share of the gap that the holes explain. Both checkpoints
-must have been trained on the same data (the test split is the ``--holes`` run's).
+must have been trained on the same data (the test split is the ``--holes`` run's). Also the share of the hole
+pixels that lie inside the eval's ambiguity regions (the targets' ground-truth-depth manifold under the
+``--holes`` row's query rule), where completion is meant to act.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from focusgs_warp.data.registry import open_dataset  # noqa: E402
 from focusgs_warp.eval import metrics  # noqa: E402
 from focusgs_warp.eval.evaluate import HOLE_ALPHA  # noqa: E402
 from focusgs_warp.model.decoder import render  # noqa: E402
+from focusgs_warp.model.query_sources import liftable_manifold  # noqa: E402
 from focusgs_warp.report import write_json  # noqa: E402
 from focusgs_warp.restore import model_from_checkpoint  # noqa: E402
 
@@ -55,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     test = open_dataset(cfg.data, "test")
     n = min(a.samples, len(test))
     scores = {"holes_row": [], "filler_row": [], "holes_filled": []}
-    hole_fraction = []
+    hole_fraction, holes, holes_in_regions = [], 0, 0
     for i in range(n):
         sample = test[i].to(a.device)
         novel = [j for j, flag in enumerate(sample.novel or []) if flag]
@@ -69,15 +72,22 @@ def main(argv: list[str] | None = None) -> int:
         for key, pred in (("holes_row", pred_h), ("filler_row", pred_f),
                           ("holes_filled", filled(pred_h, out_h.alpha[novel], pred_f))):
             scores[key].append(float(metrics.psnr(pred, gt).mean()))
-        hole_fraction.append(float((out_h.alpha[novel] < HOLE_ALPHA).float().mean()))
+        hole = out_h.alpha[novel] < HOLE_ALPHA
+        hole_fraction.append(float(hole.float().mean()))
+        if sample.targets.depths is not None:
+            region = liftable_manifold(sample.targets.depths, cfg.model.ambiguity)[novel]
+            holes, holes_in_regions = holes + int(hole.sum()), holes_in_regions + int((hole & region).sum())
     result = {"holes": a.holes, "holes_row": cfg.row, "holes_step": ckpt_h.get("step"),
               "filler": a.filler, "filler_row": cfg_f.row, "filler_step": ckpt_f.get("step"), "samples": n,
               "hole_alpha": HOLE_ALPHA, "hole_fraction_novel": statistics.fmean(hole_fraction),
+              "holes_inside_regions": holes_in_regions / holes if holes else None,
               "novel_psnr": {k: statistics.fmean(v) for k, v in scores.items()}}
     s = result["novel_psnr"]
     print(f"{n} test samples, novel views: {cfg.row} {s['holes_row']:.2f} dB (holes: "
           f"{100 * result['hole_fraction_novel']:.1f} % of the pixels), {cfg_f.row} {s['filler_row']:.2f}, "
           f"{cfg.row} with its holes filled from {cfg_f.row} {s['holes_filled']:.2f}")
+    if result["holes_inside_regions"] is not None:
+        print(f"{100 * result['holes_inside_regions']:.1f} % of the hole pixels lie inside the ambiguity regions")
     if a.out:
         write_json(a.out, result, indent=1)
     return 0
