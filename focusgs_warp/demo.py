@@ -68,7 +68,7 @@ def main(args) -> int:
     with torch.no_grad():
         novel = [i for i, n in enumerate(sample.novel) if n]
         views = sample.targets.select(novel)
-        rgb = render(recon.gaussians, views).rgb
+        rgb = recon.render(views).rgb
     print("[3/4] novel views ->", os.path.join(args.out, "novel"), "and compare.png")
     save_views(rgb, views.names, os.path.join(args.out, "novel"))
     save_compare(recon, sample, os.path.join(args.out, "compare.png"))

@@ -124,7 +124,7 @@ from focusgs_warp.model.decoder import render
 
 t0 = time.perf_counter()
 with torch.no_grad():
-    out = render(recon.gaussians, sample.targets)
+    out = recon.render(sample.targets)
 print(f"rendered {out.rgb.shape[0]} views of {recon.counts()['total']} Gaussians in {time.perf_counter() - t0:.1f} s")
 
 gt = sample.targets.images

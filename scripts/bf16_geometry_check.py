@@ -60,7 +60,7 @@ def main() -> int:
                                  ("bf16_old_geometry", "bf16", old_geometry)):
         torch.manual_seed(0)  # the same query draw in every run
         with torch.no_grad(), autocast(a.device, precision), ctx():
-            renders[name] = render(model(sample).gaussians, sample.targets).rgb.float().clamp(0, 1)
+            renders[name] = model(sample).render(sample.targets).rgb.float().clamp(0, 1)
     gt = sample.targets.images
     result = {"checkpoint": os.path.basename(a.checkpoint), "sample": sample.key, "device": a.device}
     for name, img in renders.items():

@@ -65,8 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         if not novel:
             raise ValueError(f"test sample {i}: no novel target views to score")
         with torch.no_grad():
-            out_h = render(model_h(sample).gaussians, sample.targets)
-            out_f = render(model_f(sample).gaussians, sample.targets)
+            out_h = model_h(sample).render(sample.targets)
+            out_f = model_f(sample).render(sample.targets)
         gt = sample.targets.images[novel]
         pred_h, pred_f = out_h.rgb.clamp(0, 1)[novel], out_f.rgb.clamp(0, 1)[novel]
         for key, pred in (("holes_row", pred_h), ("filler_row", pred_f),

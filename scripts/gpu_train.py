@@ -75,7 +75,7 @@ def bf16_check(model, data, device: str, bins: int) -> dict:
         imgs = {}
         for p in ("fp32", "bf16"):
             with torch.no_grad(), autocast(device, p):
-                imgs[p] = render(model(s).gaussians, s.targets).rgb.clamp(0, 1)
+                imgs[p] = model(s).render(s.targets).rgb.clamp(0, 1)
         out.append(float(psnr(imgs["bf16"], imgs["fp32"]).mean()))
     return {"psnr_bf16_vs_fp32": out, "min": min(out)}
 

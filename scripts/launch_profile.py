@@ -107,7 +107,7 @@ def profile_row(row: str, scale: str, height: int, width: int, weights_dir: str,
     sample = synthetic_sample(height, width, device="cpu")
     objective = Objective(FocusGSLoss(LossConfig(lambda_lpips=0.0, lambda_comp_lpips=0.0)))
     with torch.no_grad():  # warm-up: Warp compiles, lazy buffers
-        render(model(sample).gaussians, sample.targets)
+        model(sample).render(sample.targets)
     counter = Counter()
     attribute_submodules(model, counter)
     launch = wp.launch
@@ -127,7 +127,7 @@ def profile_row(row: str, scale: str, height: int, width: int, weights_dir: str,
         with counter, torch.no_grad():
             recon = model(sample, stage=counter.at)
             with counter.at("render"):
-                render(recon.gaussians, sample.targets)
+                recon.render(sample.targets)
         inference = {k: dict(ops=counter.ops[k], warp=counter.warp[k], syncs=counter.syncs[k],
                              sync_ops=dict(counter.sync_names[k])) for k in list(counter.ops)}
         model.train()

@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     for i in range(n):
         sample = test[i].to(a.device)
         with torch.no_grad():
-            pred = render(model(sample).gaussians, sample.targets).rgb.clamp(0, 1)
+            pred = model(sample).render(sample.targets).rgb.clamp(0, 1)
         err = (pred - sample.targets.images).square().mean(-1)  # [V, H, W]
         if sample.targets.depths is None:
             raise ValueError("the test split has no ground-truth target depth: no regions to score")

@@ -108,7 +108,7 @@ def _infer_once(model, sample, precision, stage=None):
         recon = model(sample, stage=stage)
         ctx = stage("render") if stage is not None else contextlib.nullcontext()
         with ctx:
-            render(recon.gaussians, sample.targets)
+            recon.render(sample.targets)
     return recon
 
 
@@ -122,7 +122,7 @@ def bench_inference(model, sample, precision: str, device, warmup: int, repeats:
 
     g = recon.gaussians
     recon_t = time_median_ms(reconstruct, device=device, warmup=1, repeats=repeats)
-    render_t = time_median_ms(lambda: render(g, sample.targets), device=device, warmup=1, repeats=repeats)
+    render_t = time_median_ms(lambda: render(g, sample.targets, sky=recon.sky), device=device, warmup=1, repeats=repeats)
     total_t = time_median_ms(lambda: _infer_once(model, sample, precision), device=device, warmup=1, repeats=repeats)
     counts = recon.counts()
     return dict(stages=timer.medians(), reconstruction_ms=recon_t["median_ms"], render_18_ms=render_t["median_ms"],

@@ -70,7 +70,7 @@ def main(args) -> int:
         recon = model(sample)
         novel = [i for i, n in enumerate(sample.novel) if n] or list(range(sample.targets.count))
         views = sample.targets.select(novel)
-        out = render(recon.gaussians, views)
+        out = recon.render(views)
     names = views.names or [f"view{i:02d}" for i in range(views.count)]
     for p in save_views(out.rgb, names, args.out):
         print(p)

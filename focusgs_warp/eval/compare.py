@@ -37,7 +37,7 @@ def compare_image(recon, sample: Sample, *, views: list[int] | None = None) -> n
         views = [i for i, n in enumerate(sample.novel) if n] or list(range(sample.targets.count))
     targets = sample.targets.select(views)
     with torch.no_grad():
-        full = render(recon.gaussians, targets)
+        full = recon.render(targets)
         extra = render(recon.extra, targets) if recon.extra is not None else None
     to8 = lambda x: (x.detach().float().clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)  # noqa: E731
     rows = []

@@ -125,7 +125,7 @@ def evaluate_sample(model, sample, *, lpips_fn=None, score_mask: bool = True, pr
         recon = model(sample)
     _sync(device)
     t1 = time.perf_counter()
-    out = render(recon.gaussians, sample.targets)
+    out = recon.render(sample.targets)
     _sync(device)
     t2 = time.perf_counter()
     pred = out.rgb.clamp(0, 1)

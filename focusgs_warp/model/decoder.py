@@ -23,12 +23,22 @@ class Render:
     expected_depth: torch.Tensor
 
 
-def render(gaussians: Gaussians, views: Views, *, background=None) -> Render:
-    """Render ``gaussians`` at ``views`` (all views in one launch)."""
+def render(gaussians: Gaussians, views: Views, *, background=None, sky=None) -> Render:
+    """Render ``gaussians`` at ``views`` (all views in one launch).
+
+    ``background``: a colour [3] or [V, 3] behind the Gaussians (the rasterizer's; default black). ``sky``: a
+    :class:`focusgs_warp.model.sky.Sky`, whose colour along each pixel's ray is added with weight ``1 - alpha``
+    instead (not both).
+    """
+    if sky is not None and background is not None:
+        raise ValueError("background, sky: expected at most one of them, got both")
     g = gaussians
     out = rasterize(g.means, g.quats, g.scales, g.opacities, g.colors, views.viewmats, views.Ks,
                     views.width, views.height, background=background, check_finite=False)
-    return Render(rgb=out.rgb, depth=out.depth, alpha=out.alpha, expected_depth=out.expected_depth)
+    rgb = out.rgb
+    if sky is not None:
+        rgb = rgb + (1.0 - out.alpha)[..., None] * sky.at(views).to(rgb.dtype)
+    return Render(rgb=rgb, depth=out.depth, alpha=out.alpha, expected_depth=out.expected_depth)
 
 
 __all__ = ["Render", "render"]

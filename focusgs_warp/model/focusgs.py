@@ -26,9 +26,11 @@ from focusgs_warp.config import check_fields
 from focusgs_warp.data.sample import Sample
 from focusgs_warp.model.backbone import Backbone, BackboneConfig
 from focusgs_warp.model.completion import CompletionConfig, TargetedCompletion
+from focusgs_warp.model.decoder import Render, render
 from focusgs_warp.model.gaussians import Gaussians
 from focusgs_warp.model.pixel_branch import PixelBranch, PixelBranchConfig
 from focusgs_warp.model.query_sources import HEAD_SOURCES, AmbiguityConfig, QuerySource, mask_head, sample_anchors
+from focusgs_warp.model.sky import Sky, SkyConfig, SkyHead
 from focusgs_warp.model.volume_branch import VolumeBranch, VolumeBranchConfig
 
 
@@ -48,6 +50,9 @@ class FocusGSConfig:
     """Where completion queries come from (ours, random volume, mask variants)."""
     volume: VolumeBranchConfig | None = None
     """Omni-Scene-like dense volume branch; None disables it."""
+    sky: SkyConfig | None = None
+    """A predicted sky behind every G_final render (``model.sky``); None renders onto black, as the paper's
+    protocol does."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -87,6 +92,7 @@ class Reconstruction:
         used_fallback: True when the mask was empty and queries came from all pixels' segments.
         anchors: the sampled query anchors [Q, 3] before refinement, or None.
         mask_logits: the learned mask head's logits [V, H, W] (``learned`` source only), or None.
+        sky: the predicted sky (``model.sky``), or None (black).
     """
 
     base: Gaussians
@@ -98,6 +104,11 @@ class Reconstruction:
     used_fallback: bool = False
     anchors: torch.Tensor | None = None
     mask_logits: torch.Tensor | None = None
+    sky: Sky | None = None
+
+    def render(self, views) -> Render:
+        """G_final rendered at ``views`` over the sky (black without one): what every score and image uses."""
+        return render(self.gaussians, views, sky=self.sky)
 
     @property
     def extra(self) -> Gaussians | None:
@@ -138,6 +149,7 @@ class FocusGS(nn.Module):
         self.mask_head = None
         if config.completion is not None and config.query_source in HEAD_SOURCES:
             self.mask_head = mask_head(config.pixel.unet_channels[0])
+        self.sky = SkyHead(config.backbone.fpn_channels, config.sky) if config.sky is not None else None
 
     def forward(self, sample: Sample, *, generator: torch.Generator | None = None, stage=None) -> Reconstruction:
         """Reconstruct one sample from its input views.
@@ -152,10 +164,11 @@ class FocusGS(nn.Module):
         H, W = views.height, views.width
         with stage("backbone"):
             levels = self.backbone(views.images)
+            sky = self.sky(levels[-1]) if self.sky is not None else None
         with stage("pixel"):
             pix = self.pixel(levels[0], Ks=views.Ks, viewmats=views.viewmats, height=H, width=W,
                              pseudo_depth=sample.pseudo_depth, pseudo_conf=sample.pseudo_conf, images=views.images)
-            recon = Reconstruction(base=pix.gaussians, depth=pix.depth)
+            recon = Reconstruction(base=pix.gaussians, depth=pix.depth, sky=sky)
             if self.mask_head is not None:
                 recon.mask_logits = self.mask_head(pix.features)[:, 0]
         if self.completion is not None:

@@ -60,7 +60,7 @@ def preview(model, batch) -> dict:
     """First target view's render, its depth and the first input view's query mask."""
     sample = batch[0]
     recon = model(sample)
-    out = render(recon.gaussians, sample.targets.select([0]))
+    out = recon.render(sample.targets.select([0]))
     images = {"render": out.rgb[0].clamp(0, 1).permute(2, 0, 1), "target": sample.targets.images[0].permute(2, 0, 1),
               "depth": normalize_image(out.depth[0])}
     if recon.mask is not None:

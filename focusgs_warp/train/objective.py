@@ -83,7 +83,7 @@ class Objective:
         return terms["total"], scalars
 
     def terms(self, model, recon, sample: Sample) -> dict[str, torch.Tensor]:
-        full = render(recon.gaussians, sample.targets)
+        full = recon.render(sample.targets)
         kwargs = self._comp_inputs(model, recon, sample, full) if recon.extra is not None else {}
         terms = self.loss(full.rgb, sample.targets.images, **kwargs)
         if recon.mask_logits is not None:
