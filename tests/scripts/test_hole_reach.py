@@ -1,0 +1,60 @@
+"""scripts/hole_reach.py: point-to-segment distances, window depth ranges and input visibility, against loops."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from focusgs_warp.data.sample import Views
+from focusgs_warp.geometry import look_at_viewmat
+
+
+def test_point_segment_distance_matches_dense_sampling_of_the_segments(load_script):
+    mod = load_script("hole_reach")
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(700, 3, generator=g) * 3  # more than one chunk
+    p0, p1 = torch.randn(9, 3, generator=g) * 2, torch.randn(9, 3, generator=g) * 2
+    got = mod.point_segment_distance(x, p0, p1)
+    t = torch.linspace(0, 1, 4001, dtype=torch.float64)
+    pts = (p0.double()[:, None] + t[None, :, None] * (p1 - p0).double()[:, None]).reshape(-1, 3)
+    want = torch.cdist(x.double(), pts).amin(1)
+    assert torch.all(got <= want + 1e-6)  # exact minimum is at most the sampled one
+    assert torch.allclose(got, want, atol=2e-3)
+    assert torch.isinf(mod.point_segment_distance(x[:3], p0[:0], p1[:0])).all()
+
+
+def test_window_range_is_the_valid_min_and_max_of_each_window(load_script):
+    mod = load_script("hole_reach")
+    g = torch.Generator().manual_seed(1)
+    depth = torch.rand(2, 6, 7, generator=g) * 50
+    valid = torch.rand(2, 6, 7, generator=g) > 0.3
+    valid[1, :3, :3] = False  # a pixel whose whole 3x3 window is invalid keeps its own depth
+    lo, hi = mod.window_range(depth, valid, 3)
+    for v in range(2):
+        for y in range(6):
+            for x in range(7):
+                win = [(depth[v, j, i].item()) for j in range(max(0, y - 1), min(6, y + 2))
+                       for i in range(max(0, x - 1), min(7, x + 2)) if valid[v, j, i]]
+                want = (min(win), max(win)) if win else (depth[v, y, x].item(),) * 2
+                assert (lo[v, y, x].item(), hi[v, y, x].item()) == pytest.approx(want), (v, y, x)
+    with pytest.raises(ValueError, match="k"):
+        mod.window_range(depth, valid, 4)
+
+
+def test_input_visibility_classes(load_script):
+    """One camera at the origin looking along +y at a wall 10 m away: a point on the wall is visible, one behind
+    it occluded, one in front free space, one behind the camera outside; a sky pixel counts as free space."""
+    mod = load_script("hole_reach")
+    H, W = 8, 8
+    K = torch.tensor([[8.0, 0.0, 4.0], [0.0, 8.0, 4.0], [0.0, 0.0, 1.0]])[None]
+    vm = look_at_viewmat((0.0, 0.0, 0.0), (0.0, 10.0, 0.0))[None]
+    depths = torch.full((1, H, W), 10.0)
+    depths[0, 0, :] = 0.0  # the top row sees sky
+    views = Views(images=torch.zeros(1, H, W, 3), Ks=K, viewmats=vm, depths=depths)
+    top = math.tan(math.atan(3.5 / 8.0))  # the direction through the centre of pixel row 0 (z up in the world)
+    pts = torch.tensor([[0.0, 10.0, 0.0], [0.0, 14.0, 0.0], [0.0, 6.0, 0.0], [0.0, -5.0, 0.0], [0.0, 10.0, 10 * top]])
+    got = mod.input_visibility(pts, views).tolist()
+    assert got == [0, 1, 2, 3, 2]
+    assert [mod.VISIBILITY[c] for c in got[:4]] == ["visible", "occluded", "free_space", "outside"]
+    assert np.isclose(top, 0.4375)
