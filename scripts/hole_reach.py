@@ -2,6 +2,9 @@
 
     python scripts/hole_reach.py --checkpoint RUN/checkpoints/step_00000800.pt [--samples 16] [--out JSON]
 
+The novel views are also scored as rendered and with the ground truth's colour behind the pixels whose true
+depth is sky (a perfect sky, everything else kept; the sky is not a Gaussian, so no query can fill it).
+
 Rows that place G_base at the (pseudo) depth leave holes in novel views where the background they disocclude
 shows through (``focusgs eval``'s ``coverage``: rendered alpha below 0.5). Completion can fill a hole only if
 some query lands near the surface seen there. For every hole pixel of the novel targets this script
@@ -34,6 +37,7 @@ import torch
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..")))
 
 from focusgs_warp.data.registry import open_dataset  # noqa: E402
+from focusgs_warp.eval import metrics  # noqa: E402
 from focusgs_warp.eval.evaluate import HOLE_ALPHA  # noqa: E402
 from focusgs_warp.model.decoder import render  # noqa: E402
 from focusgs_warp.model.query_sources import liftable, manifold_mask  # noqa: E402
@@ -148,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     dist = {"hole": {"paper": [], "span": []}, "scene": {"paper": [], "span": []}}
     classes = {"hole": [], "scene": []}
     err_holes = []
+    psnr = {"as_rendered": [], "oracle_sky": []}
     counts = {"hole_pixels": 0, "hole_pixels_sky_or_clipped": 0, "segments": 0, "span_length_ratio": [],
               "novel_error": 0.0, "novel_error_holes_sky_or_clipped": 0.0}
     for i in range(n):
@@ -160,6 +165,16 @@ def main(argv: list[str] | None = None) -> int:
             out = recon.render(sample.targets)
             alpha = out.alpha
         err = ((out.rgb.clamp(0, 1) - sample.targets.images) ** 2).sum(-1)  # [V, H, W] squared error
+        # the same render with the ground truth's colour behind the pixels whose true depth is sky: what a perfect
+        # sky would give, everything else kept (per-image PSNR over the novel views, as focusgs eval scores)
+        gt_sky = (sample.targets.depths == 0)[..., None]
+        with torch.no_grad():
+            bare = render(recon.gaussians, sample.targets).rgb  # without the row's own sky, if it has one
+            behind = recon.sky.at(sample.targets) if recon.sky is not None else torch.zeros_like(bare)
+        oracle = bare + (1 - out.alpha)[..., None] * torch.where(gt_sky, sample.targets.images, behind)
+        nv = novel.to(out.rgb.device)
+        psnr["as_rendered"].append(float(metrics.psnr(out.rgb.clamp(0, 1)[nv], sample.targets.images[nv]).mean()))
+        psnr["oracle_sky"].append(float(metrics.psnr(oracle.clamp(0, 1)[nv], sample.targets.images[nv]).mean()))
         depth, valid = liftable(recon.depth.detach().float(), amb)
         mask = manifold_mask(depth, amb) & valid
         views = sample.inputs
@@ -215,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
               "hole_alpha": HOLE_ALPHA, "kernel_size": amb.kernel_size, "kappa_rel": amb.kappa_rel,
               "kappa_abs": amb.kappa_abs, **counts,
               "span_length_ratio": sum(ratio) / len(ratio) if ratio else None, "reach": reach,
-              "by_input_visibility": by_class, "novel_error_share": error_share}
+              "by_input_visibility": by_class, "novel_error_share": error_share,
+              "novel_psnr": {k: sum(v) / len(v) for k, v in psnr.items()}}
     print(f"{n} test samples of {cfg.row} @ {ckpt.get('step')}: {counts['hole_pixels']} novel hole pixels "
           f"({counts['hole_pixels_sky_or_clipped']} sky or clipped, left out), {counts['segments']} segments; "
           f"span segments {result['span_length_ratio']:.2f}x the paper's total length")
@@ -233,6 +249,8 @@ def main(argv: list[str] | None = None) -> int:
                 f" (paper/span within 0.5 m: {100 * b['paper_within_0.5m']:.1f} / {100 * b['span_within_0.5m']:.1f} %)"
                 if b.get("paper_within_0.5m") is not None else ""))
         print(f"  {key:5s} points by input visibility: " + "; ".join(parts))
+    print(f"  novel PSNR {result['novel_psnr']['as_rendered']:.2f} dB as rendered, "
+          f"{result['novel_psnr']['oracle_sky']:.2f} dB with the true colour behind the true sky")
     print("  share of the novel views' squared error: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in error_share.items()))
     if a.out:
         write_json(a.out, result, indent=1)
