@@ -58,3 +58,18 @@ def test_input_visibility_classes(load_script):
     assert got == [0, 1, 2, 3, 2]
     assert [mod.VISIBILITY[c] for c in got[:4]] == ["visible", "occluded", "free_space", "outside"]
     assert np.isclose(top, 0.4375)
+
+
+def test_input_visibility_takes_the_best_class_over_the_views(load_script):
+    """Three cameras looking along +y: A at the origin sees a wall at 10 m, B at the origin one at 5 m, C is 30 m to
+    the side. A point on A's wall (behind B's, outside C) is visible; one behind both walls (outside C) is
+    occluded; one behind all three cameras is outside."""
+    mod = load_script("hole_reach")
+    H, W = 8, 8
+    K = torch.tensor([[8.0, 0.0, 4.0], [0.0, 8.0, 4.0], [0.0, 0.0, 1.0]]).repeat(3, 1, 1)
+    vm = torch.stack([look_at_viewmat((0.0, 0.0, 0.0), (0.0, 10.0, 0.0)), look_at_viewmat((0.0, 0.0, 0.0), (0.0, 10.0, 0.0)),
+                      look_at_viewmat((30.0, 0.0, 0.0), (30.0, 10.0, 0.0))])
+    depths = torch.stack([torch.full((H, W), 10.0), torch.full((H, W), 5.0), torch.full((H, W), 10.0)])
+    views = Views(images=torch.zeros(3, H, W, 3), Ks=K, viewmats=vm, depths=depths)
+    pts = torch.tensor([[0.0, 10.0, 0.0], [0.0, 14.0, 0.0], [0.0, -5.0, 0.0]])
+    assert mod.input_visibility(pts, views).tolist() == [0, 1, 3]
