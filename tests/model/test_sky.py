@@ -131,3 +131,22 @@ def test_model_with_a_sky_trains_it_and_renders_over_it():
         bare = render(recon.gaussians, sample.targets)
         sky = recon.sky.at(sample.targets)
     assert torch.allclose(out.rgb, bare.rgb + (1 - bare.alpha)[..., None] * sky, atol=1e-6)
+
+
+def test_eval_scores_the_render_over_the_sky():
+    """``focusgs eval`` scores what a user sees: with a sky whose colour differs from black, its PSNR is the one of
+    the Gaussians over that sky, not over black."""
+    from focusgs_warp.eval import metrics
+    from focusgs_warp.eval.evaluate import evaluate_sample
+
+    sample = tiny_sample()
+    model = FocusGS(dataclasses.replace(tiny_config("depth_init"), sky=SkyConfig(sh_degree=0))).eval()
+    with torch.no_grad():
+        model.sky.mlp[-1].bias.fill_(2.0)  # a bright uniform sky
+        recon = model(sample)
+        over_sky = recon.render(sample.targets).rgb.clamp(0, 1)
+        over_black = render(recon.gaussians, sample.targets).rgb.clamp(0, 1)
+        row = evaluate_sample(model, sample, score_mask=False)
+    gt = sample.targets.images
+    assert row["all"]["psnr"] == pytest.approx(float(metrics.psnr(over_sky, gt).mean()), abs=1e-4)
+    assert abs(float(metrics.psnr(over_black, gt).mean()) - row["all"]["psnr"]) > 0.05
