@@ -24,7 +24,6 @@ from focusgs_warp.eval.cli_render import save_views
 from focusgs_warp.eval.compare import save_compare
 from focusgs_warp.eval.evaluate import evaluate_sample
 from focusgs_warp.io import Cameras, export_gaussians, export_ply, validate_stage
-from focusgs_warp.model.decoder import render
 from focusgs_warp.precision import autocast, check_precision, configure
 from focusgs_warp.restore import default_device, model_from_checkpoint
 

@@ -27,7 +27,6 @@ from focusgs_warp.data.dataset import BenchmarkDataset  # noqa: E402
 from focusgs_warp.demo import ASSET  # noqa: E402
 from focusgs_warp.eval.metrics import psnr  # noqa: E402
 from focusgs_warp.model import deformable_attention as da  # noqa: E402
-from focusgs_warp.model.decoder import render  # noqa: E402
 from focusgs_warp.precision import autocast  # noqa: E402
 from focusgs_warp.report import write_json  # noqa: E402
 from focusgs_warp.restore import model_from_checkpoint  # noqa: E402

@@ -29,7 +29,6 @@ sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..")
 from focusgs_warp.data.registry import open_dataset  # noqa: E402
 from focusgs_warp.eval import metrics  # noqa: E402
 from focusgs_warp.eval.evaluate import HOLE_ALPHA  # noqa: E402
-from focusgs_warp.model.decoder import render  # noqa: E402
 from focusgs_warp.model.query_sources import liftable_manifold  # noqa: E402
 from focusgs_warp.report import write_json  # noqa: E402
 from focusgs_warp.restore import model_from_checkpoint  # noqa: E402

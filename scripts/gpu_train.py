@@ -66,7 +66,6 @@ def bf16_check(model, data, device: str, bins: int) -> dict:
     import torch
 
     from focusgs_warp.eval.metrics import psnr
-    from focusgs_warp.model.decoder import render
     from focusgs_warp.precision import autocast
 
     out = []

@@ -39,9 +39,9 @@ sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..")
 from focusgs_warp.data.registry import open_dataset  # noqa: E402
 from focusgs_warp.eval import metrics  # noqa: E402
 from focusgs_warp.eval.evaluate import HOLE_ALPHA  # noqa: E402
-from focusgs_warp.model.decoder import render  # noqa: E402
+from focusgs_warp.geometry import pixel_rays, project_points  # noqa: E402
 from focusgs_warp.model.query_sources import liftable, manifold_mask  # noqa: E402
-from focusgs_warp.ops.lifting import camera_frames, lift_segments  # noqa: E402
+from focusgs_warp.ops.lifting import lift_segments  # noqa: E402
 from focusgs_warp.report import write_json  # noqa: E402
 from focusgs_warp.restore import model_from_checkpoint  # noqa: E402
 
@@ -79,12 +79,9 @@ def point_segment_distance(x: torch.Tensor, p0: torch.Tensor, p1: torch.Tensor) 
 
 def world_points(depth: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
     """World points ``[P, 3]`` of the pixels ``pix`` [P, 3] (view, row, column) at camera-z ``depth`` [V, H, W]."""
-    k_inv, r_c2w, t_c2w = camera_frames(Ks.float(), viewmats.float())
+    origins, dirs = pixel_rays(Ks.float(), viewmats.float(), depth.shape[1], depth.shape[2])
     v, y, x = pix.unbind(-1)
-    uv1 = torch.stack([x.float() + 0.5, y.float() + 0.5, torch.ones_like(x, dtype=torch.float32)], -1)
-    ray_cam = torch.einsum("pij,pj->pi", k_inv[v], uv1)
-    ray = torch.einsum("pij,pj->pi", r_c2w[v], ray_cam)
-    return t_c2w[v] + depth[v, y, x][:, None] * ray
+    return origins[v, y, x] + depth[v, y, x][:, None] * dirs[v, y, x]
 
 
 def input_visibility(x: torch.Tensor, inputs, rel_tol: float = 0.05, abs_tol: float = 0.3) -> torch.Tensor:
@@ -94,11 +91,8 @@ def input_visibility(x: torch.Tensor, inputs, rel_tol: float = 0.05, abs_tol: fl
     where the input sees sky, in some view and visible in none: the scene changed between the frames, e.g. a car
     moved), 3 ``outside`` (in no input frustum)."""
     v, h, w = inputs.depths.shape
-    cam = torch.einsum("vij,pj->vpi", inputs.viewmats.float()[:, :3, :3], x.float()) + inputs.viewmats.float()[:, None, :3, 3]
-    z = cam[..., 2]
-    uvw = torch.einsum("vij,vpj->vpi", inputs.Ks.float(), cam)
-    u = uvw[..., 0] / z.clamp_min(1e-6)
-    vv = uvw[..., 1] / z.clamp_min(1e-6)
+    uv, z, _ = project_points(x.float(), inputs.Ks.float(), inputs.viewmats.float())
+    u, vv = uv[..., 0], uv[..., 1]
     inside = (z > 0.1) & (u >= 0) & (u < w) & (vv >= 0) & (vv < h)
     ui, vi = u.long().clamp(0, w - 1), vv.long().clamp(0, h - 1)
     seen = inputs.depths[torch.arange(v)[:, None], vi, ui]
@@ -107,7 +101,7 @@ def input_visibility(x: torch.Tensor, inputs, rel_tol: float = 0.05, abs_tol: fl
     front = inside & ((seen <= 0) | (seen > z + tol))
     out = torch.full((x.shape[0],), 3, dtype=torch.long)
     out[inside.any(0)] = 1
-    out[(front & ~visible).any(0) & ~visible.any(0)] = 2
+    out[front.any(0)] = 2  # front and visible exclude each other in a view; visible anywhere wins below
     out[visible.any(0)] = 0
     return out
 
@@ -168,10 +162,9 @@ def main(argv: list[str] | None = None) -> int:
         # the same render with the ground truth's colour behind the pixels whose true depth is sky: what a perfect
         # sky would give, everything else kept (per-image PSNR over the novel views, as focusgs eval scores)
         gt_sky = (sample.targets.depths == 0)[..., None]
-        with torch.no_grad():
-            bare = render(recon.gaussians, sample.targets).rgb  # without the row's own sky, if it has one
-            behind = recon.sky.at(sample.targets) if recon.sky is not None else torch.zeros_like(bare)
-        oracle = bare + (1 - out.alpha)[..., None] * torch.where(gt_sky, sample.targets.images, behind)
+        with torch.no_grad():  # the row's own sky (black without one) swapped for the truth where the truth is sky
+            behind = recon.sky.at(sample.targets) if recon.sky is not None else torch.zeros_like(out.rgb)
+        oracle = out.rgb + (1 - out.alpha)[..., None] * torch.where(gt_sky, sample.targets.images - behind, 0.0)
         nv = novel.to(out.rgb.device)
         psnr["as_rendered"].append(float(metrics.psnr(out.rgb.clamp(0, 1)[nv], sample.targets.images[nv]).mean()))
         psnr["oracle_sky"].append(float(metrics.psnr(oracle.clamp(0, 1)[nv], sample.targets.images[nv]).mean()))

@@ -36,7 +36,6 @@ sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..")
 import warp as wp  # noqa: E402
 
 from focusgs_warp.bench.model import model_config, synthetic_sample  # noqa: E402
-from focusgs_warp.model.decoder import render  # noqa: E402
 from focusgs_warp.model.focusgs import FocusGS  # noqa: E402
 from focusgs_warp.report import write_json  # noqa: E402
 from focusgs_warp.train.losses import FocusGSLoss, LossConfig  # noqa: E402

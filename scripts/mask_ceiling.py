@@ -30,7 +30,6 @@ import torch
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..")))
 
 from focusgs_warp.data.registry import open_dataset  # noqa: E402
-from focusgs_warp.model.decoder import render  # noqa: E402
 from focusgs_warp.model.query_sources import liftable_manifold, rgb_edge_mask  # noqa: E402
 from focusgs_warp.report import write_json  # noqa: E402
 from focusgs_warp.restore import model_from_checkpoint  # noqa: E402

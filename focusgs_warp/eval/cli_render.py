@@ -11,7 +11,6 @@ import torch
 from focusgs_warp.cli_types import count
 from focusgs_warp.data.registry import at_root, open_dataset
 from focusgs_warp.errors import UserError, writing
-from focusgs_warp.model.decoder import render
 from focusgs_warp.restore import default_device, model_from_checkpoint
 
 

@@ -24,6 +24,7 @@ from torch import nn
 
 from focusgs_warp.checks import check_positive_int
 from focusgs_warp.config import check_fields
+from focusgs_warp.geometry import pixel_rays
 
 MAX_DEGREE = 2
 _C0 = 0.28209479177387814  # 1 / (2 sqrt(pi))
@@ -66,16 +67,9 @@ def sh_basis(dirs: torch.Tensor, degree: int) -> torch.Tensor:
 
 
 def ray_directions(Ks: torch.Tensor, viewmats: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """Unit world directions ``[V, H, W, 3]`` (float32) of the pixel centres of pinhole views (docs/conventions.md)."""
-    from focusgs_warp.ops.lifting import camera_frames
-
-    k_inv, r_c2w, _ = camera_frames(Ks, viewmats)
-    dev = k_inv.device
-    y, x = torch.meshgrid(torch.arange(height, device=dev, dtype=torch.float32) + 0.5,
-                          torch.arange(width, device=dev, dtype=torch.float32) + 0.5, indexing="ij")
-    pix = torch.stack([x, y, torch.ones_like(x)], -1)
-    d = torch.einsum("vij,vhwj->vhwi", r_c2w, torch.einsum("vij,hwj->vhwi", k_inv, pix))
-    return d / torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+    """Unit world directions ``[V, H, W, 3]`` of the pixel centres of pinhole views (``geometry.pixel_rays``)."""
+    _, dirs = pixel_rays(Ks, viewmats, height, width)
+    return dirs / torch.linalg.vector_norm(dirs, dim=-1, keepdim=True)
 
 
 @dataclass

@@ -18,7 +18,6 @@ import torch
 from focusgs_warp.config import to_dict
 from focusgs_warp.configs import ROWS, SCALES
 from focusgs_warp.data.registry import open_dataset
-from focusgs_warp.model.decoder import render
 from focusgs_warp.model.focusgs import FocusGS
 from focusgs_warp.presets import load_run_config
 from focusgs_warp.train.distributed import cleanup, exit_worker, setup_distributed
