@@ -94,6 +94,11 @@ class CompletionConfig:
     """Scale [m] of the queries before the first block (sets their first key points)."""
     init_opacity: float = 0.1
     """Head bias so the first predicted opacities start near this value."""
+    pixel_level: bool = False
+    """Also attend to the pixel branch's full-resolution features (FocusGS passes them as the first level,
+    through a 1x1 conv to the backbone's channels; ``attention.num_levels`` counts it). Without it the queries
+    see the images only through the backbone's stride-4 (and coarser) features, so G_comp cannot be sharper
+    than those; the pixel branch's features carry its RGB skip conv when that is on."""
 
     def __post_init__(self) -> None:
         check_fields(self)

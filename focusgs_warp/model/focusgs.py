@@ -150,6 +150,9 @@ class FocusGS(nn.Module):
         if config.completion is not None and config.query_source in HEAD_SOURCES:
             self.mask_head = mask_head(config.pixel.unet_channels[0])
         self.sky = SkyHead(config.backbone.fpn_channels, config.sky) if config.sky is not None else None
+        self.pixel_level = None  # completion.pixel_level: pixel features -> the backbone levels' channels
+        if config.completion is not None and config.completion.pixel_level:
+            self.pixel_level = nn.Conv2d(config.pixel.unet_channels[0], config.backbone.fpn_channels, 1)
 
     def forward(self, sample: Sample, *, generator: torch.Generator | None = None, stage=None) -> Reconstruction:
         """Reconstruct one sample from its input views.
@@ -178,8 +181,10 @@ class FocusGS(nn.Module):
                 anchors = sample_anchors(self.config, recon, sample, generator)
             with stage("completion"):
                 n_levels = self.config.completion.attention.num_levels
-                out = self.completion(anchors.positions, levels[:n_levels], views.Ks, views.viewmats,
-                                      image_size=(H, W))
+                maps = list(levels[:n_levels])
+                if self.pixel_level is not None:  # full resolution first, then the backbone's coarser levels
+                    maps = [self.pixel_level(pix.features)] + maps[:n_levels - 1]
+                out = self.completion(anchors.positions, maps, views.Ks, views.viewmats, image_size=(H, W))
             recon.completion = out.gaussians
             recon.anchors = anchors.positions
             recon.mask, recon.n_segments, recon.used_fallback = anchors.mask, anchors.n_segments, anchors.used_fallback

@@ -98,3 +98,34 @@ def test_all_rows_have_presets_and_bad_configs_fail():
     with pytest.raises(ValueError):
         dataclasses.replace(cfg, query_source="bogus")
     assert dataclasses.replace(cfg, query_source="oracle").query_source is QuerySource.ORACLE
+
+
+@pytest.mark.parametrize("num_levels", [1, 2])
+def test_pixel_level_gives_completion_the_pixel_features_at_full_resolution(num_levels):
+    """``completion.pixel_level``: the first attended level is the pixel features at H x W, then the backbone's;
+    G_comp's loss then reaches the pixel branch's U-Net, which it cannot without the option."""
+    sample = tiny_sample()
+    H, W = sample.inputs.height, sample.inputs.width
+    seen = {}
+    for pixel_level in (False, True):
+        cfg = tiny_config("focusgs")
+        att = dataclasses.replace(cfg.completion.attention, num_levels=num_levels)
+        cfg = dataclasses.replace(cfg, completion=dataclasses.replace(cfg.completion, attention=att,
+                                                                      pixel_level=pixel_level))
+        torch.manual_seed(0)
+        model = FocusGS(cfg).train()
+        forward = model.completion.forward
+        model.completion.forward = lambda anchors, maps, *a, **k: (seen.__setitem__(pixel_level, maps),
+                                                                    forward(anchors, maps, *a, **k))[1]
+        recon = model(sample, generator=torch.Generator().manual_seed(0))
+        recon.completion.colors.sum().backward()
+        maps = seen[pixel_level]
+        assert len(maps) == num_levels
+        unet = [p.grad for n, p in model.named_parameters() if n.startswith("pixel.unet.")]
+        reached = any(g is not None and g.abs().sum() > 0 for g in unet)
+        assert reached is pixel_level
+        if pixel_level:
+            assert maps[0].shape == (sample.inputs.count, cfg.backbone.fpn_channels, H, W)
+            assert model.pixel_level.weight.grad.abs().sum() > 0
+        else:
+            assert model.pixel_level is None and maps[0].shape[-1] < W
