@@ -19,7 +19,9 @@ Protocol (Omni-Scene's, ``shared/reference/protocols_and_baselines.md`` 1.8-1.9)
   ambiguity manifold of the ground-truth depth with the query rule (``ambiguity`` options: scaled tau_g,
   dilation, the clip range), the same pixels for every row. PSNR of the pooled pixels inside and outside
   it per sample, the fraction it covers, and for rows with extra Gaussians (completion / volume) their
-  share of the rendered weight inside and outside (the sum of G_comp's compositing weights in G_final).
+  share of the rendered weight inside and outside (the sum of G_comp's compositing weights in G_final), and the
+  PSNR inside and outside of the same model's G_base rendered alone (over its sky): G_final's PSNR minus this is
+  what the extra Gaussians add there (negative where they cover good base Gaussians with worse colour).
   None when the targets have no ground-truth depth (real data). Computed after the timings, with the mask
   diagnostics.
 - Holes (``coverage``): per view group (novel, input), the fraction of target pixels where the rendered
@@ -90,6 +92,8 @@ class EvalResult:
             lines.append(f"Ambiguity regions at the targets (cover {f(r['fraction'])}): PSNR inside {f(r['psnr_in'], 2)}, "
                          f"outside {f(r['psnr_out'], 2)}; extra Gaussians' share of the rendered weight inside "
                          f"{f(r['extra_weight_in'])}, outside {f(r['extra_weight_out'])}")
+            if r.get("base_psnr_in") is not None:
+                lines.append(f"G_base alone there: PSNR inside {f(r['base_psnr_in'], 2)}, outside {f(r['base_psnr_out'], 2)}")
         if self.coverage is not None:
             h = self.coverage
             lines.append(f"Holes (rendered alpha < {HOLE_ALPHA}): novel views {f(h['holes_novel'])} of the pixels, "
@@ -176,8 +180,12 @@ def _region_scores(config, recon, sample, pred) -> dict[str, float | None] | Non
     err = (pred - sample.targets.images).square().mean(-1)
     psnr = lambda m: float(-10 * torch.log10(err[m].mean().clamp_min(1e-10))) if m.any() else None  # noqa: E731
     scores = {"fraction": float(region.float().mean()), "psnr_in": psnr(region), "psnr_out": psnr(~region),
-              "extra_weight_in": None, "extra_weight_out": None}
+              "extra_weight_in": None, "extra_weight_out": None, "base_psnr_in": None, "base_psnr_out": None}
     if recon.extra is not None:
+        # G_base alone over the same sky: what the extra Gaussians add (or take away) inside and outside
+        base = render(recon.base, sample.targets, sky=recon.sky).rgb.clamp(0, 1)
+        err = (base - sample.targets.images).square().mean(-1)
+        scores["base_psnr_in"], scores["base_psnr_out"] = psnr(region), psnr(~region)
         # colour 1 on the extra Gaussians, 0 on G_base, black background: the red channel is their weight sum
         g = recon.gaussians
         marker = torch.zeros_like(g.colors)

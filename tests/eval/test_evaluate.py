@@ -109,6 +109,9 @@ def test_input_views_and_regions_match_an_independent_recount():
         marker[recon.base.count:] = 1.0
         weight, _, _ = rasterize_reference(g.means, g.quats, g.scales, g.opacities, marker, t.viewmats, t.Ks,
                                            t.width, t.height)
+        b = recon.base
+        base_rgb, _, _ = rasterize_reference(b.means, b.quats, b.scales, b.opacities, b.colors, t.viewmats, t.Ks,
+                                             t.width, t.height)
     regions = res["regions"]
     region = _numpy_manifold(t.depths.numpy(), model.config.ambiguity)
     err = ((rgb.clamp(0, 1) - t.images) ** 2).mean(-1).numpy().astype(np.float64)
@@ -120,6 +123,10 @@ def test_input_views_and_regions_match_an_independent_recount():
     assert regions["extra_weight_in"] == pytest.approx(w[region].mean(), abs=1e-4)
     assert regions["extra_weight_out"] == pytest.approx(w[~region].mean(), abs=1e-4)
     assert 0 < regions["extra_weight_in"] < alpha.numpy()[region].mean() + 1e-6
+    base_err = ((base_rgb.clamp(0, 1) - t.images) ** 2).mean(-1).numpy().astype(np.float64)
+    assert regions["base_psnr_in"] == pytest.approx(-10 * np.log10(base_err[region].mean()), abs=1e-3)
+    assert regions["base_psnr_out"] == pytest.approx(-10 * np.log10(base_err[~region].mean()), abs=1e-3)
+    assert abs(regions["base_psnr_in"] - regions["psnr_in"]) > 1e-3  # G_comp changes the render there
     # holes: pixels of rendered alpha < 0.5 per view group, and their share of the group's squared error
     hole = alpha.numpy() < 0.5
     assert 0 < hole.mean() < 1
@@ -133,4 +140,4 @@ def test_input_views_and_regions_match_an_independent_recount():
 def test_rows_without_extra_gaussians_report_no_weight_share():
     torch.manual_seed(0)
     regions = evaluate_sample(FocusGS(tiny_config("pixel_baseline")).eval(), tiny_sample())["regions"]
-    assert regions["psnr_in"] is not None and regions["extra_weight_in"] is None
+    assert regions["psnr_in"] is not None and regions["extra_weight_in"] is None and regions["base_psnr_in"] is None
