@@ -177,15 +177,19 @@ def _region_scores(config, recon, sample, pred) -> dict[str, float | None] | Non
     if depth is None:
         return None
     region = liftable_manifold(depth, config.ambiguity)
-    err = (pred - sample.targets.images).square().mean(-1)
-    psnr = lambda m: float(-10 * torch.log10(err[m].mean().clamp_min(1e-10))) if m.any() else None  # noqa: E731
-    scores = {"fraction": float(region.float().mean()), "psnr_in": psnr(region), "psnr_out": psnr(~region),
+
+    def psnr_in_out(rgb) -> tuple[float | None, float | None]:  # pooled over the pixels inside / outside
+        err = (rgb - sample.targets.images).square().mean(-1)
+        return tuple(float(-10 * torch.log10(err[m].mean().clamp_min(1e-10))) if m.any() else None
+                     for m in (region, ~region))
+
+    psnr_in, psnr_out = psnr_in_out(pred)
+    scores = {"fraction": float(region.float().mean()), "psnr_in": psnr_in, "psnr_out": psnr_out,
               "extra_weight_in": None, "extra_weight_out": None, "base_psnr_in": None, "base_psnr_out": None}
     if recon.extra is not None:
         # G_base alone over the same sky: what the extra Gaussians add (or take away) inside and outside
         base = render(recon.base, sample.targets, sky=recon.sky).rgb.clamp(0, 1)
-        err = (base - sample.targets.images).square().mean(-1)
-        scores["base_psnr_in"], scores["base_psnr_out"] = psnr(region), psnr(~region)
+        scores["base_psnr_in"], scores["base_psnr_out"] = psnr_in_out(base)
         # colour 1 on the extra Gaussians, 0 on G_base, black background: the red channel is their weight sum
         g = recon.gaussians
         marker = torch.zeros_like(g.colors)

@@ -114,9 +114,8 @@ def test_pixel_level_gives_completion_the_pixel_features_at_full_resolution(num_
                                                                       pixel_level=pixel_level))
         torch.manual_seed(0)
         model = FocusGS(cfg).train()
-        forward = model.completion.forward
-        model.completion.forward = lambda anchors, maps, *a, **k: (seen.__setitem__(pixel_level, maps),
-                                                                    forward(anchors, maps, *a, **k))[1]
+        # forward(anchors, feature_maps, Ks, viewmats, ...): keep the feature maps it is given
+        model.completion.register_forward_pre_hook(lambda _, args: seen.__setitem__(pixel_level, args[1]))
         recon = model(sample, generator=torch.Generator().manual_seed(0))
         recon.completion.colors.sum().backward()
         maps = seen[pixel_level]
