@@ -23,7 +23,8 @@ Options beyond the paper's text (measured choices, see the README):
 
 - ``comp_views``: where G_comp's own terms are taken. ``"inputs"`` (the paper, literally: O_d lives on the
   input views) or ``"targets"``: the RGB terms at every target view (novel ones included), each with its
-  own mask from its rendered depth (focusgs_warp.train.objective), the depth term at the input views.
+  own mask from its rendered depth (focusgs_warp.train.objective), the depth term at the input views;
+  ``"novel"``: the same at the novel targets only (the re-rendered inputs left out).
 - ``comp_depth``: ``"confidence"`` weights |depth error| by the pseudo-depth confidence (Omni-Scene), which
   is lowest exactly inside the ambiguity mask; ``"robust"`` is unweighted over pixels with a valid pseudo
   depth and uses ``c log(1 + |e| / c)`` (``c = comp_depth_scale`` m), so the wrong, blurred pseudo depth
@@ -58,6 +59,7 @@ class CompViews(str, Enum):
 
     INPUTS = "inputs"  # the paper: O_d lives on the input views
     TARGETS = "targets"  # the RGB terms at every target view, each with its own mask
+    NOVEL = "novel"  # as TARGETS at the novel targets only
 
 
 class CompDepth(str, Enum):
@@ -85,7 +87,7 @@ class LossConfig:
     masked_lpips: MaskedLpips = MaskedLpips.MASKED_IMAGE
     """How the masked LPIPS is formed: "masked_image" or "spatial" (see the module docstring)."""
     comp_views: CompViews = CompViews.INPUTS
-    """Views of G_comp's own terms: "inputs" (the paper) or "targets" (module docstring). At tiny scale (CPU, step
+    """Views of G_comp's own terms: "inputs" (the paper), "targets" or "novel" (module docstring). At tiny scale (CPU, step
     200) "targets" trained to 17.76 dB PSNR vs 19.38 for "inputs" (docs/results/tables_tiny_after_fidelity.md)."""
     comp_depth: CompDepth = CompDepth.ROBUST
     """Masked depth term: "robust" (default) or "confidence" (weighted, Omni-Scene; module docstring). Measured on

@@ -9,6 +9,8 @@
 - With ``loss.comp_views="targets"`` the extra Gaussians are rendered at every target view too (one launch
   for targets + inputs): the RGB terms use the targets, each with its own mask from the detached G_final
   render (:func:`target_masks`), the depth term stays at the inputs (the only views with pseudo depth).
+  ``comp_views="novel"`` is the same at the novel targets only, so G_comp is never asked to stand alone
+  where the pixel-aligned Gaussians already reproduce their own input view.
 - The mask is the one the queries were lifted from (the ambiguity manifold for FocusGS, the variant's
   mask for the mask rows, the manifold for random-volume queries); for the Omni-like row it is
   Omni-Scene's: input pixels whose pseudo-depth point lies inside the volume range.
@@ -66,6 +68,20 @@ def concat_views(a: Views, b: Views) -> Views:
                  viewmats=torch.cat([a.viewmats, b.viewmats]))
 
 
+def select_views(views: Views, index: torch.Tensor) -> Views:
+    """The views of ``views`` at ``index`` (a 1-D index tensor), in that order."""
+    return Views(images=views.images[index], Ks=views.Ks[index], viewmats=views.viewmats[index])
+
+
+def novel_indices(sample: Sample) -> torch.Tensor:
+    """Indices of the targets flagged novel (``comp_views="novel"``); an error when there are none."""
+    index = [i for i, is_novel in enumerate(sample.novel) if is_novel]
+    if not index:
+        raise ValueError("sample.novel: comp_views='novel' needs at least one target flagged novel, got "
+                         f"{sample.novel!r}")
+    return torch.tensor(index, device=sample.targets.images.device)
+
+
 class Objective:
     """``objective(model, sample) -> (loss, scalars)`` for :class:`focusgs_warp.train.trainer.Trainer`."""
 
@@ -104,10 +120,14 @@ class Objective:
             extra = render(recon.extra, sample.inputs)
             return dict(comp_rgb=extra.rgb, comp_target_rgb=sample.inputs.images, comp_depth=extra.depth,
                         ambiguity_mask=mask, **depth_in)
-        n_t = sample.targets.count
-        extra = render(recon.extra, concat_views(sample.targets, sample.inputs))
         masks = target_masks(cfg, full, sample.targets, volume=recon.volume is not None)
-        return dict(comp_rgb=extra.rgb[:n_t], comp_target_rgb=sample.targets.images, comp_depth=extra.depth[n_t:],
+        targets = sample.targets
+        if self.loss.config.comp_views is CompViews.NOVEL:
+            novel = novel_indices(sample)
+            targets, masks = select_views(targets, novel), masks[novel]
+        n_t = targets.count
+        extra = render(recon.extra, concat_views(targets, sample.inputs))
+        return dict(comp_rgb=extra.rgb[:n_t], comp_target_rgb=targets.images, comp_depth=extra.depth[n_t:],
                     ambiguity_mask=masks, depth_mask=mask, **depth_in)
 
     def _learned_mask_term(self, model, recon, sample: Sample, terms: dict) -> dict:

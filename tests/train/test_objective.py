@@ -102,20 +102,34 @@ def _with_novel_view(sample):
 
 def test_comp_loss_sees_novel_views_with_comp_views_targets():
     """comp_views="targets": G_comp's RGB terms depend on a novel view's image and send it gradient;
-    comp_views="inputs" (the paper) never looks at it. The depth term stays at the inputs."""
+    comp_views="inputs" (the paper) never looks at it; "novel" looks at it and not at the re-rendered inputs.
+    The depth term stays at the inputs."""
     torch.manual_seed(0)
     model = FocusGS(tiny_config("focusgs")).train()
     sample = _with_novel_view(tiny_sample())
-    for views in ("inputs", "targets"):
+    for views in ("inputs", "targets", "novel"):
         obj = Objective(FocusGSLoss(dataclasses.replace(NO_LPIPS, comp_views=views)))
         image = sample.targets.images.clone().requires_grad_(True)
         s = dataclasses.replace(sample, targets=dataclasses.replace(sample.targets, images=image))
         torch.manual_seed(1)
         terms = obj.terms(model, model(s, generator=torch.Generator().manual_seed(0)), s)
         (grad,) = torch.autograd.grad(terms["comp_l1"], image, allow_unused=True)
-        novel = 0.0 if grad is None else float(grad[6].abs().sum())
-        assert (novel > 0) == (views == "targets"), views
+        grad = torch.zeros_like(image) if grad is None else grad
+        novel, inputs = float(grad[6].abs().sum()), float(grad[:6].abs().sum())
+        assert (novel > 0) == (views != "inputs"), views
+        assert (inputs > 0) == (views == "targets"), views
         assert torch.isfinite(terms["comp_depth"])
+
+
+def test_comp_views_novel_needs_a_novel_target():
+    """comp_views="novel" on a sample without novel targets is an error naming sample.novel."""
+    import pytest
+
+    model = FocusGS(tiny_config("focusgs")).train()
+    sample = dataclasses.replace(tiny_sample(), novel=[False] * 6)
+    obj = Objective(FocusGSLoss(dataclasses.replace(NO_LPIPS, comp_views="novel")))
+    with pytest.raises(ValueError, match="sample.novel"):
+        obj(model, sample)
 
 
 def test_target_masks_follow_the_rendered_depth_and_holes():
@@ -166,4 +180,4 @@ def test_paper_scale_refuses_random_backbone_and_requires_lpips():
     with pytest.raises(ValueError, match="weights_path"):
         FocusGS(cfg.model)
     with pytest.raises(ValueError, match="comp_views"):
-        LossConfig(comp_views="novel")
+        LossConfig(comp_views="all")
