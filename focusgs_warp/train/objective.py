@@ -68,18 +68,13 @@ def concat_views(a: Views, b: Views) -> Views:
                  viewmats=torch.cat([a.viewmats, b.viewmats]))
 
 
-def select_views(views: Views, index: torch.Tensor) -> Views:
-    """The views of ``views`` at ``index`` (a 1-D index tensor), in that order."""
-    return Views(images=views.images[index], Ks=views.Ks[index], viewmats=views.viewmats[index])
-
-
-def novel_indices(sample: Sample) -> torch.Tensor:
+def novel_indices(sample: Sample) -> list[int]:
     """Indices of the targets flagged novel (``comp_views="novel"``); an error when there are none."""
     index = [i for i, is_novel in enumerate(sample.novel) if is_novel]
     if not index:
         raise ValueError("sample.novel: comp_views='novel' needs at least one target flagged novel, got "
                          f"{sample.novel!r}")
-    return torch.tensor(index, device=sample.targets.images.device)
+    return index
 
 
 class Objective:
@@ -124,7 +119,7 @@ class Objective:
         targets = sample.targets
         if self.loss.config.comp_views is CompViews.NOVEL:
             novel = novel_indices(sample)
-            targets, masks = select_views(targets, novel), masks[novel]
+            targets, masks = targets.select(novel), masks[novel]
         n_t = targets.count
         extra = render(recon.extra, concat_views(targets, sample.inputs))
         return dict(comp_rgb=extra.rgb[:n_t], comp_target_rgb=targets.images, comp_depth=extra.depth[n_t:],
