@@ -113,7 +113,8 @@ def _train(args, cfg, info) -> int:
     dataset = open_dataset(cfg.data, cfg.data.train_split)
     model, init_seed = build_model(cfg)
     loss = FocusGSLoss(cfg.loss)
-    objective = Objective(loss.to(info.device))
+    trainer = None
+    objective = Objective(loss.to(info.device), progress=lambda: (trainer.step, trainer.cfg.max_steps))
     extra = {"init_seed": init_seed, **provenance(model, loss)}
     trainer = Trainer(model, dataset, make_loss_fn(objective), cfg.trainer, collate_fn=list, preview_fn=preview,
                       config_dict=to_dict(cfg), extra=extra, dist_info=info,

@@ -96,6 +96,10 @@ class LossConfig:
     below 0.1, so confidence weighting all but drops the term exactly where completion acts."""
     comp_depth_scale: float = 1.0
     """``c`` of the robust depth term [m]: errors below it count as L1, far above it logarithmically."""
+    comp_off_last: int = 0
+    """L_comp switched off for the last ``comp_off_last`` of ``trainer.max_steps`` (G_final then trains on the full
+    terms alone), as Omni-Scene switches off its volume-only losses for the last 1,000 iterations (protocol 1.5);
+    0 (default) keeps it on throughout, as the paper says nothing of it."""
     lpips_required: bool = False
     """Raise when LPIPS is unavailable instead of dropping its terms with a warning."""
     vgg_weights: str | None = None
@@ -106,6 +110,8 @@ class LossConfig:
         for name in ("lambda_lpips", "lambda_comp", "lambda_comp_lpips", "lambda_comp_depth", "learned_mask_weight"):
             if not 0 <= getattr(self, name) < float("inf"):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {getattr(self, name)!r}")
+        if self.comp_off_last < 0:
+            raise ValueError(f"comp_off_last: expected an integer >= 0 (steps), got {self.comp_off_last!r}")
         if not 0 < self.comp_depth_scale < float("inf"):
             raise ValueError(f"comp_depth_scale: expected a finite number > 0, got {self.comp_depth_scale!r}")
 

@@ -14,6 +14,8 @@
 - The mask is the one the queries were lifted from (the ambiguity manifold for FocusGS, the variant's
   mask for the mask rows, the manifold for random-volume queries); for the Omni-like row it is
   Omni-Scene's: input pixels whose pseudo-depth point lies inside the volume range.
+- ``loss.comp_off_last=N`` leaves the masked terms out for the last N steps of the run (Omni-Scene's schedule);
+  the objective then needs ``progress`` (the trainer's step and ``max_steps``).
 - A row with a learned mask head adds ``loss.learned_mask_weight * BCE(head logits, oracle error mask of G_base)``.
 """
 
@@ -80,8 +82,20 @@ def novel_indices(sample: Sample) -> list[int]:
 class Objective:
     """``objective(model, sample) -> (loss, scalars)`` for :class:`focusgs_warp.train.trainer.Trainer`."""
 
-    def __init__(self, loss) -> None:
+    def __init__(self, loss, progress=None) -> None:
+        """``progress``: ``() -> (step, max_steps)`` of the run, required with ``loss.comp_off_last > 0``."""
+        if loss.config.comp_off_last and progress is None:
+            raise ValueError("progress: loss.comp_off_last > 0 needs the run's () -> (step, max_steps), got None")
         self.loss = loss
+        self.progress = progress
+
+    def comp_on(self) -> bool:
+        """Whether the masked terms of the extra Gaussians are in this step's loss (``loss.comp_off_last``)."""
+        off = self.loss.config.comp_off_last
+        if not off:
+            return True
+        step, max_steps = self.progress()
+        return step < max_steps - off
 
     def __call__(self, model, sample: Sample):
         recon = model(sample)
@@ -95,7 +109,7 @@ class Objective:
 
     def terms(self, model, recon, sample: Sample) -> dict[str, torch.Tensor]:
         full = recon.render(sample.targets)
-        kwargs = self._comp_inputs(model, recon, sample, full) if recon.extra is not None else {}
+        kwargs = self._comp_inputs(model, recon, sample, full) if recon.extra is not None and self.comp_on() else {}
         terms = self.loss(full.rgb, sample.targets.images, **kwargs)
         if recon.mask_logits is not None:
             terms = self._learned_mask_term(model, recon, sample, terms)

@@ -111,3 +111,16 @@ def test_a_stop_signal_saves_then_exits_128_plus_it(tmp_path, tiny_dataset, sig,
     assert f"interrupted by {sig.name}" in err.decode()
     step = read_checkpoint(list_checkpoints(out / "checkpoints")[-1])["step"]
     assert 0 < step < 400
+
+
+def test_comp_off_last_leaves_the_masked_terms_out_of_the_last_steps(tmp_path, tiny_dataset):
+    """loss.comp_off_last=1 of 3 steps: steps 1 and 2 log L_comp's terms, step 3 only the full terms."""
+    import json
+
+    out = tmp_path / "run"
+    args = tiny_train_args(tiny_dataset, str(out), "trainer.max_steps=3", "trainer.log_every=1",
+                           "loss.comp_off_last=1")
+    assert main(args) == 0
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    has_comp = {r["step"]: "train/comp_l1" in r for r in rows if "train/loss" in r}
+    assert has_comp == {1: True, 2: True, 3: False}, has_comp

@@ -181,3 +181,25 @@ def test_paper_scale_refuses_random_backbone_and_requires_lpips():
         FocusGS(cfg.model)
     with pytest.raises(ValueError, match="comp_views"):
         LossConfig(comp_views="all")
+
+
+def test_comp_off_last_switches_the_masked_terms_off_at_the_end():
+    """loss.comp_off_last=3 of 10 steps: the comp terms are in the loss at step 6, out of it from step 7 on
+    (the total is then the full L1 alone); without the run's progress the objective refuses to build."""
+    import pytest
+
+    cfg = dataclasses.replace(NO_LPIPS, comp_off_last=3)
+    with pytest.raises(ValueError, match="progress"):
+        Objective(FocusGSLoss(cfg))
+    step = [6]
+    obj = Objective(FocusGSLoss(cfg), progress=lambda: (step[0], 10))
+    torch.manual_seed(0)
+    model, sample = FocusGS(tiny_config("focusgs")).train(), tiny_sample()
+    recon = model(sample, generator=torch.Generator().manual_seed(0))
+    on = obj.terms(model, recon, sample)
+    step[0] = 7
+    off = obj.terms(model, recon, sample)
+    assert "comp_l1" in on and float(on["total"]) > float(on["full_l1"])
+    assert "comp_l1" not in off and torch.equal(off["total"], off["full_l1"])
+    with pytest.raises(ValueError, match="comp_off_last"):
+        LossConfig(comp_off_last=-1)
