@@ -80,7 +80,7 @@ def check_layer(cls: type, data: Mapping[str, Any] | None, *, path: str = "") ->
         return
     hints, _ = _check_keys(cls, data, path)
     for key, value in data.items():
-        section = _section(hints[key])
+        section = config_section(hints[key])
         if section is not None and isinstance(value, Mapping):
             check_layer(section, value, path=_join(path, key))
         else:
@@ -186,7 +186,7 @@ def _check_keys(cls: type, data, path: str) -> tuple[dict[str, Any], frozenset[s
     return hints, names
 
 
-def _section(tp) -> type | None:
+def config_section(tp) -> type | None:
     """The dataclass of a field typed ``Config`` or ``Config | None``, else None."""
     if typing.get_origin(tp) in (typing.Union, types.UnionType):
         inner = [a for a in typing.get_args(tp) if a is not type(None)]

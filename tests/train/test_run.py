@@ -1,6 +1,7 @@
 """Tests for the run configs: focusgs_warp.presets composes focusgs_warp/configs (defaults <- base <- scale <-
 row), every file is checked on its own, and focusgs_warp.train.run loads stored configs."""
 
+import copy
 import os
 import shutil
 
@@ -166,3 +167,21 @@ def test_migrate_run_config_moves_the_learned_mask_weight():
     migrated = migrate_run_config(old)
     assert migrated == new and "learned_mask_weight" in old["model"]["ambiguity"]  # the input is not changed
     assert refused_changes(None, {}, migrated, new) == []
+
+
+def test_migrate_run_config_fills_fields_added_since_at_their_defaults():
+    """A checkpoint written before an option existed (no ``model.completion.pixel_level``, ``loss.comp_off_last``,
+    ``model.sky.*`` field) resumes: the migrated dict holds the defaults and no change is refused; setting the new
+    option to something else on resume still is."""
+    new = to_dict(run_preset("focusgs", "tiny", ["model.sky={}"]))
+    old = copy.deepcopy(new)
+    del old["model"]["completion"]["pixel_level"], old["loss"]["comp_off_last"]
+    sky_field = next(iter(old["model"]["sky"]))
+    del old["model"]["sky"][sky_field]
+    assert {k for k, *_ in refused_changes(None, {}, old, new)} == {
+        "model.completion.pixel_level", "loss.comp_off_last", f"model.sky.{sky_field}"}
+    migrated = migrate_run_config(old)
+    assert migrated == new and "pixel_level" not in old["model"]["completion"]  # the input is not changed
+    assert refused_changes(None, {}, migrated, new) == []
+    changed = to_dict(run_preset("focusgs", "tiny", ["model.sky={}", "model.completion.pixel_level=true"]))
+    assert [k for k, *_ in refused_changes(None, {}, migrated, changed)] == ["model.completion.pixel_level"]
