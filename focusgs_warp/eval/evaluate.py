@@ -26,7 +26,10 @@ Protocol (Omni-Scene's, ``shared/reference/protocols_and_baselines.md`` 1.8-1.9)
   diagnostics.
 - Holes (``coverage``): per view group (novel, input), the fraction of target pixels where the rendered
   alpha is below 0.5 (the black background shows through: nothing covers a disocclusion) and the share of
-  the group's squared RGB error that sits in them, pooled over the pixels of a sample's views.
+  the group's squared RGB error that sits in them, pooled over the pixels of a sample's views. With a predicted
+  sky (``model.sky``) such pixels are mostly sky seen through on purpose, so ``surface_holes_*`` and
+  ``surface_hole_error_share_*`` count only the holes where the ground truth has a surface (GT depth > 0):
+  the sky shows where a surface should be. None without a sky or without GT depth.
 """
 
 from __future__ import annotations
@@ -99,6 +102,11 @@ class EvalResult:
             lines.append(f"Holes (rendered alpha < {HOLE_ALPHA}): novel views {f(h['holes_novel'])} of the pixels, "
                          f"{f(h['hole_error_share_novel'])} of their squared error; input views "
                          f"{f(h['holes_input'])}, {f(h['hole_error_share_input'])}")
+            if h.get("surface_holes_novel") is not None:
+                lines.append(f"Holes where the ground truth has a surface (the sky shows through elsewhere): novel "
+                             f"views {f(h['surface_holes_novel'])} of the pixels, {f(h['surface_hole_error_share_novel'])} "
+                             f"of their squared error; input views {f(h['surface_holes_input'])}, "
+                             f"{f(h['surface_hole_error_share_input'])}")
         if self.lpips_note:
             lines.append(f"LPIPS: {self.lpips_note}")
         return "\n".join(lines)
@@ -143,7 +151,8 @@ def evaluate_sample(model, sample, *, lpips_fn=None, score_mask: bool = True, pr
         row[name] = _scores(pred[views], gt[views], lpips_fn) if views else None
         if row[name] is not None:
             row[name]["pcc"] = None if ref is None else float(metrics.pcc(out.depth[views], ref[views]))
-    row["coverage"] = _coverage(out.alpha, pred, gt, {"novel": novel, "input": inputs})
+    surface = sample.targets.depths > 0 if recon.sky is not None and sample.targets.depths is not None else None
+    row["coverage"] = _coverage(out.alpha, pred, gt, {"novel": novel, "input": inputs}, surface=surface)
     views = sample.targets.count
     row["latency_ms"] = {"reconstruction": (t1 - t0) * 1e3, "render_per_view": (t2 - t1) * 1e3 / views,
                          "total": (t2 - t0) * 1e3}
@@ -156,18 +165,20 @@ HOLE_ALPHA = 0.5
 """A target pixel is a hole where the rendered alpha is below this."""
 
 
-def _coverage(alpha, pred, target, groups: dict[str, list[int]]) -> dict[str, float | None]:
-    """Per view group: the fraction of pixels that are holes and their share of the squared error (module docstring)."""
+def _coverage(alpha, pred, target, groups: dict[str, list[int]], *, surface=None) -> dict[str, float | None]:
+    """Per view group: the fraction of pixels that are holes and their share of the squared error, and the same
+    for holes on ground-truth surface pixels when ``surface`` [V, H, W] is given (module docstring)."""
     hole = alpha < HOLE_ALPHA
     err = (pred - target).square().mean(-1)
     out: dict[str, float | None] = {}
-    for name, views in groups.items():
-        out[f"holes_{name}"] = out[f"hole_error_share_{name}"] = None
-        if views:
-            h, e = hole[views], err[views]
-            total = float(e.sum())
-            out[f"holes_{name}"] = float(h.float().mean())
-            out[f"hole_error_share_{name}"] = float(e[h].sum()) / total if total > 0 else None
+    for prefix, holes in (("", hole), ("surface_", None if surface is None else hole & surface)):
+        for name, views in groups.items():
+            out[f"{prefix}holes_{name}"] = out[f"{prefix}hole_error_share_{name}"] = None
+            if views and holes is not None:
+                h, e = holes[views], err[views]
+                total = float(e.sum())
+                out[f"{prefix}holes_{name}"] = float(h.float().mean())
+                out[f"{prefix}hole_error_share_{name}"] = float(e[h].sum()) / total if total > 0 else None
     return out
 
 

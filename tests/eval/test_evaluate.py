@@ -141,3 +141,33 @@ def test_rows_without_extra_gaussians_report_no_weight_share():
     torch.manual_seed(0)
     regions = evaluate_sample(FocusGS(tiny_config("pixel_baseline")).eval(), tiny_sample())["regions"]
     assert regions["psnr_in"] is not None and regions["extra_weight_in"] is None and regions["base_psnr_in"] is None
+
+
+def test_surface_holes_count_only_ground_truth_surface_pixels_with_a_sky():
+    """With a predicted sky, ``surface_holes_*`` are the pixels of reference-rendered alpha < 0.5 where the GT
+    depth is > 0 (a GT-sky band is left out), with their share of the squared error; without a sky they are None."""
+    from focusgs_warp.model.sky import SkyConfig
+
+    torch.manual_seed(0)
+    sample = dataclasses.replace(tiny_sample(height=16, width=32), novel=[True, True, False, True, False, True])
+    depths = sample.targets.depths.clone()
+    depths[:, :4] = 0.0  # the top rows are sky in the ground truth
+    sample = dataclasses.replace(sample, targets=dataclasses.replace(sample.targets, depths=depths))
+    plain = evaluate_sample(FocusGS(tiny_config("pixel_baseline")).eval(), sample)["coverage"]
+    assert plain["surface_holes_novel"] is None and plain["holes_novel"] is not None
+    model = FocusGS(dataclasses.replace(tiny_config("pixel_baseline"), sky=SkyConfig())).eval()
+    res = evaluate_sample(model, sample)["coverage"]
+    with torch.no_grad():
+        recon = model(sample)
+        g, t = recon.gaussians, sample.targets
+        _, _, alpha = rasterize_reference(g.means, g.quats, g.scales, g.opacities, g.colors, t.viewmats, t.Ks,
+                                          t.width, t.height)
+        pred = recon.render(t).rgb.clamp(0, 1)
+    hole = (alpha.numpy() < 0.5) & (depths.numpy() > 0)
+    err = ((pred - t.images) ** 2).mean(-1).numpy().astype(np.float64)
+    assert 0 < hole.mean() < (alpha.numpy() < 0.5).mean()  # the sky band's holes are left out
+    for name, flag in (("novel", True), ("input", False)):
+        views = [i for i, n in enumerate(sample.novel) if n == flag]
+        h, e = hole[views], err[views]
+        assert res[f"surface_holes_{name}"] == pytest.approx(h.mean(), abs=2 / h.size), name
+        assert res[f"surface_hole_error_share_{name}"] == pytest.approx(e[h].sum() / e.sum(), abs=1e-3), name
