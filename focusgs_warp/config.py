@@ -80,7 +80,7 @@ def check_layer(cls: type, data: Mapping[str, Any] | None, *, path: str = "") ->
         return
     hints, _ = _check_keys(cls, data, path)
     for key, value in data.items():
-        section = config_section(hints[key])
+        section = _section(hints[key])
         if section is not None and isinstance(value, Mapping):
             check_layer(section, value, path=_join(path, key))
         else:
@@ -169,11 +169,33 @@ def _over_default(cls: type, name: str, value):
     ``CompletionConfig.attention``, whose default concatenates while the attention class's default adds)."""
     if not isinstance(value, Mapping):
         return value
-    f = next(f for f in dataclasses.fields(cls) if f.name == name)
-    default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+    default = _field_default(next(f for f in dataclasses.fields(cls) if f.name == name))
     if not dataclasses.is_dataclass(default) or isinstance(default, type):
         return value
     return merge(to_dict(default), value)
+
+
+def _field_default(f: dataclasses.Field):
+    """The default value of dataclass field ``f`` (``dataclasses.MISSING`` when it has none)."""
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+
+
+def fill_defaults(cls: type, data: dict, default=None) -> None:
+    """Write into ``data`` (a plain dict of dataclass ``cls``, in place) every init field it lacks, at the value
+    :func:`from_dict` would give it: the field's default, or inside a nested section the parent field's default
+    (``default``, as :func:`_over_default` merges it). Present sections are filled the same way; fields without
+    a default are left out."""
+    hints, names = _fields(cls)
+    for f in dataclasses.fields(cls):
+        if f.name not in names:
+            continue
+        value = _field_default(f) if default is None else getattr(default, f.name)
+        if f.name in data:
+            section = _section(hints[f.name])
+            if section is not None and isinstance(data[f.name], Mapping):
+                fill_defaults(section, data[f.name], value if dataclasses.is_dataclass(value) else None)
+        elif value is not dataclasses.MISSING:
+            data[f.name] = to_dict(value)
 
 
 def _check_keys(cls: type, data, path: str) -> tuple[dict[str, Any], frozenset[str]]:
@@ -186,7 +208,7 @@ def _check_keys(cls: type, data, path: str) -> tuple[dict[str, Any], frozenset[s
     return hints, names
 
 
-def config_section(tp) -> type | None:
+def _section(tp) -> type | None:
     """The dataclass of a field typed ``Config`` or ``Config | None``, else None."""
     if typing.get_origin(tp) in (typing.Union, types.UnionType):
         inner = [a for a in typing.get_args(tp) if a is not type(None)]

@@ -11,14 +11,12 @@ The YAML tree mirrors the source tree: ``model.backbone``, ``model.pixel``, ``mo
 from __future__ import annotations
 
 import copy
-import dataclasses
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import yaml
 
-from focusgs_warp.config import check_fields, config_section, from_dict, to_dict
+from focusgs_warp.config import check_fields, fill_defaults, from_dict, to_dict
 from focusgs_warp.data.registry import DataConfig
 from focusgs_warp.model.focusgs import FocusGSConfig
 from focusgs_warp.train.losses import LossConfig
@@ -63,23 +61,8 @@ def migrate_run_config(data: Mapping) -> dict:
         loss = out.setdefault("loss", {})
         if isinstance(loss, dict):
             loss.setdefault("learned_mask_weight", weight)
-    _fill_defaults(RunConfig, out)
+    fill_defaults(RunConfig, out)
     return out
-
-
-def _fill_defaults(cls: type, data: dict) -> None:
-    """Fields of the dataclass ``cls`` absent from ``data`` set to their defaults (plain data), in place; the
-    sections present are filled the same way. Fields without a default are left for :func:`from_dict`."""
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        if f.name in data:
-            section = config_section(hints[f.name])
-            if section is not None and isinstance(data[f.name], dict):
-                _fill_defaults(section, data[f.name])
-        elif f.default is not dataclasses.MISSING:
-            data[f.name] = to_dict(f.default)
-        elif f.default_factory is not dataclasses.MISSING:
-            data[f.name] = to_dict(f.default_factory())
 
 
 def config_yaml(cfg: RunConfig) -> str:

@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from focusgs_warp import paper
-from focusgs_warp.config import ConfigError, merge, to_dict
+from focusgs_warp.config import ConfigError, from_dict, merge, to_dict
 from focusgs_warp.configs import CONFIG_DIR, ROWS, SCALES
 from focusgs_warp.presets import compose, load_run_config, preset, run_preset, scaled_queries
 from focusgs_warp.train.resume import refused_changes
@@ -182,6 +182,11 @@ def test_migrate_run_config_fills_fields_added_since_at_their_defaults():
         "model.completion.pixel_level", "loss.comp_off_last", f"model.sky.{sky_field}"}
     migrated = migrate_run_config(old)
     assert migrated == new and "pixel_level" not in old["model"]["completion"]  # the input is not changed
+    # inside a section, the value the loader gives a missing key: the parent field's default ("cat"), not the class's
+    bare = copy.deepcopy(new)
+    del bare["model"]["completion"]["attention"]["residual"]
+    filled = migrate_run_config(bare)["model"]["completion"]["attention"]["residual"]
+    assert filled == "cat" == to_dict(from_dict(RunConfig, bare))["model"]["completion"]["attention"]["residual"]
     assert refused_changes(None, {}, migrated, new) == []
     changed = to_dict(run_preset("focusgs", "tiny", ["model.sky={}", "model.completion.pixel_level=true"]))
     assert [k for k, *_ in refused_changes(None, {}, migrated, changed)] == ["model.completion.pixel_level"]
