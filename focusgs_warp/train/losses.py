@@ -100,6 +100,14 @@ class LossConfig:
     """L_comp switched off for the last ``comp_off_last`` of ``trainer.max_steps`` (G_final then trains on the full
     terms alone), as Omni-Scene switches off its volume-only losses for the last 1,000 iterations (protocol 1.5);
     0 (default) keeps it on throughout, as the paper says nothing of it."""
+    lambda_sky: float = 0.0
+    """Weight of the sky-opacity term (needs ``model.sky``; focusgs_warp.train.objective): the mean BCE pushing
+    G_final's alpha to 0 at input pixels whose pseudo depth is at least ``sky_min_depth``, so the sky head, not
+    Gaussians at the far value, paints what the depth network calls sky (Street Gaussians' sky mask loss,
+    without a segmentation network). 0 (default) leaves it out, as the paper has no sky."""
+    sky_min_depth: float = 100.0
+    """Input pixels with pseudo depth at or beyond this [m] count as sky for ``lambda_sky`` (default: the far
+    clip of the paper's depth range; the pseudo depth puts sky at 200 m)."""
     lpips_required: bool = False
     """Raise when LPIPS is unavailable instead of dropping its terms with a warning."""
     vgg_weights: str | None = None
@@ -107,13 +115,16 @@ class LossConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
-        for name in ("lambda_lpips", "lambda_comp", "lambda_comp_lpips", "lambda_comp_depth", "learned_mask_weight"):
+        for name in ("lambda_lpips", "lambda_comp", "lambda_comp_lpips", "lambda_comp_depth", "learned_mask_weight",
+                     "lambda_sky"):
             if not 0 <= getattr(self, name) < float("inf"):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {getattr(self, name)!r}")
         if self.comp_off_last < 0:
             raise ValueError(f"comp_off_last: expected an integer >= 0 (steps), got {self.comp_off_last!r}")
         if not 0 < self.comp_depth_scale < float("inf"):
             raise ValueError(f"comp_depth_scale: expected a finite number > 0, got {self.comp_depth_scale!r}")
+        if not 0 < self.sky_min_depth < float("inf"):
+            raise ValueError(f"sky_min_depth: expected a finite number > 0 (m), got {self.sky_min_depth!r}")
 
     @property
     def uses_lpips(self) -> bool:

@@ -16,6 +16,10 @@
   Omni-Scene's: input pixels whose pseudo-depth point lies inside the volume range.
 - ``loss.comp_off_last=N`` leaves the masked terms out for the last N steps of the run (Omni-Scene's schedule);
   the objective then needs ``progress`` (the trainer's step and ``max_steps``).
+- ``loss.lambda_sky`` (with ``model.sky``) adds the mean BCE pushing G_final's alpha to 0 at the input views'
+  pixels whose pseudo depth is at least ``loss.sky_min_depth`` (:func:`sky_alpha_term`; the re-rendered input
+  targets' alpha, matched to the inputs by pose), so the full L1 there trains the sky head rather than Gaussians
+  left at the pseudo depth's far value.
 - A row with a learned mask head adds ``loss.learned_mask_weight * BCE(head logits, oracle error mask of G_base)``.
 """
 
@@ -79,6 +83,35 @@ def novel_indices(sample: Sample) -> list[int]:
     return index
 
 
+def input_target_indices(sample: Sample) -> list[int]:
+    """For each input view, the index of the target that re-renders it (not novel, same pose); an error when
+    one has none."""
+    index = []
+    for i in range(sample.inputs.count):
+        same = [j for j, is_novel in enumerate(sample.novel) if not is_novel
+                and torch.allclose(sample.targets.viewmats[j], sample.inputs.viewmats[i], atol=1e-5)
+                and torch.allclose(sample.targets.Ks[j], sample.inputs.Ks[i], atol=1e-3)]
+        if not same:
+            raise ValueError(f"sample.targets: loss.lambda_sky needs every input view among the targets (flagged not "
+                             f"novel, same Ks and viewmat), input {i} has none")
+        index.append(same[0])
+    return index
+
+
+def sky_alpha_term(full: Render, sample: Sample, min_depth: float) -> torch.Tensor:
+    """Mean BCE of G_final's alpha towards 0 over input pixels whose pseudo depth is at least ``min_depth`` [m]
+    (0 when there are none); ``full`` is G_final rendered at ``sample.targets``."""
+    if sample.pseudo_depth is None:
+        raise ValueError("sample.pseudo_depth: loss.lambda_sky finds the sky from the input views' pseudo depth, got None")
+    sky = sample.pseudo_depth >= min_depth
+    alpha = full.alpha[input_target_indices(sample)].float()[sky]
+    if alpha.numel() == 0:
+        return full.alpha.sum() * 0.0
+    # BCE(alpha, 0) = -log(1 - alpha), written out (F.binary_cross_entropy refuses CUDA autocast); alpha is
+    # kept below 1 - 1e-6 so a fully opaque pixel's gradient stays finite (torch's BCE caps the log instead).
+    return -torch.log1p(-alpha.clamp(max=1.0 - 1e-6)).mean()
+
+
 class Objective:
     """``objective(model, sample) -> (loss, scalars)`` for :class:`focusgs_warp.train.trainer.Trainer`."""
 
@@ -111,6 +144,8 @@ class Objective:
         full = recon.render(sample.targets)
         kwargs = self._comp_inputs(model, recon, sample, full) if recon.extra is not None and self.comp_on() else {}
         terms = self.loss(full.rgb, sample.targets.images, **kwargs)
+        if self.loss.config.lambda_sky > 0:
+            terms = self._sky_term(recon, sample, full, terms)
         if recon.mask_logits is not None:
             terms = self._learned_mask_term(model, recon, sample, terms)
         return terms
@@ -138,6 +173,16 @@ class Objective:
         extra = render(recon.extra, concat_views(targets, sample.inputs))
         return dict(comp_rgb=extra.rgb[:n_t], comp_target_rgb=targets.images, comp_depth=extra.depth[n_t:],
                     ambiguity_mask=masks, depth_mask=mask, **depth_in)
+
+    def _sky_term(self, recon, sample: Sample, full: Render, terms: dict) -> dict:
+        """``loss.lambda_sky`` times :func:`sky_alpha_term`, added to the total as ``sky_alpha``."""
+        if recon.sky is None:
+            raise ValueError("loss.lambda_sky: the sky-opacity term needs a predicted sky (model.sky), got none; "
+                             "without one the pixels it clears would render black")
+        term = sky_alpha_term(full, sample, self.loss.config.sky_min_depth)
+        terms = dict(terms, sky_alpha=term)
+        terms["total"] = terms["total"] + self.loss.config.lambda_sky * term
+        return terms
 
     def _learned_mask_term(self, model, recon, sample: Sample, terms: dict) -> dict:
         """BCE of the learned mask head towards the oracle error mask of G_base at the input views."""

@@ -203,3 +203,72 @@ def test_comp_off_last_switches_the_masked_terms_off_at_the_end():
     assert "comp_l1" not in off and torch.equal(off["total"], off["full_l1"])
     with pytest.raises(ValueError, match="comp_off_last"):
         LossConfig(comp_off_last=-1)
+
+
+def _sky_sample():
+    """The tiny sample with pseudo-depth sky (200 m) on the top rows, and its targets reordered as driving data's
+    are (a novel view first, then the inputs in reverse order), so the term must match inputs to targets by pose."""
+    sample = _with_novel_view(tiny_sample())
+    pseudo = sample.pseudo_depth.clone()
+    pseudo[:, :5] = 200.0
+    pseudo[2, 5:9, :7] = 100.0  # exactly at sky_min_depth: sky
+    pseudo[3, 5, :7] = 99.9  # just nearer: not sky
+    order = [6, 5, 4, 3, 2, 1, 0]
+    t = sample.targets
+    targets = type(t)(images=t.images[order], Ks=t.Ks[order], viewmats=t.viewmats[order])
+    return dataclasses.replace(sample, targets=targets, novel=[sample.novel[i] for i in order], pseudo_depth=pseudo)
+
+
+def test_sky_alpha_term_is_the_bce_of_the_input_views_alpha_on_far_pseudo_depth():
+    """sky_alpha_term: -log(1 - alpha) averaged over input pixels with pseudo depth >= sky_min_depth, each read
+    from the target that re-renders that input (found by pose, not by order); compared with torch's BCE on
+    pixels picked by hand."""
+    import torch.nn.functional as F
+
+    from focusgs_warp.model.decoder import Render
+    from focusgs_warp.train.objective import sky_alpha_term
+
+    sample = _sky_sample()
+    g = torch.Generator().manual_seed(3)
+    alpha = torch.rand(sample.targets.count, sample.targets.height, sample.targets.width, generator=g) * 0.98
+    full = Render(rgb=torch.zeros(*alpha.shape, 3), depth=alpha, alpha=alpha, expected_depth=alpha)
+    picked = []
+    for i in range(6):  # input i is target 6 - i (the reversed order above); target 0 is the novel view
+        sky = sample.pseudo_depth[i] >= 100.0
+        picked.append(alpha[6 - i][sky])
+    picked = torch.cat(picked)
+    assert picked.numel() == 6 * 5 * 64 + 4 * 7  # the top rows, plus input 2's patch at exactly 100 m
+    expect = F.binary_cross_entropy(picked, torch.zeros_like(picked))
+    torch.testing.assert_close(sky_alpha_term(full, sample, 100.0), expect)
+    assert float(sky_alpha_term(full, sample, 1000.0)) == 0.0  # no sky that far: a defined 0
+
+
+def test_sky_term_enters_the_loss_and_needs_a_sky_and_the_inputs_among_the_targets():
+    """loss.lambda_sky adds lambda * sky_alpha to the total and its gradient reaches the pixel branch; without
+    model.sky it is an error naming loss.lambda_sky; with an input view missing from the targets one naming
+    sample.targets."""
+    import pytest
+
+    from focusgs_warp.model.sky import SkyConfig
+
+    cfg = dataclasses.replace(tiny_config("pixel_baseline"), sky=SkyConfig())
+    torch.manual_seed(0)
+    model, sample = FocusGS(cfg).train(), _sky_sample()
+    recon = model(sample)
+    plain = Objective(FocusGSLoss(NO_LPIPS)).terms(model, recon, sample)
+    terms = Objective(FocusGSLoss(dataclasses.replace(NO_LPIPS, lambda_sky=0.5))).terms(model, recon, sample)
+    assert "sky_alpha" not in plain and float(terms["sky_alpha"].detach()) > 0
+    torch.testing.assert_close(terms["total"], plain["total"] + 0.5 * terms["sky_alpha"])
+    terms["sky_alpha"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.pixel.head.parameters())
+    obj = Objective(FocusGSLoss(dataclasses.replace(NO_LPIPS, lambda_sky=0.5)))
+    no_sky = FocusGS(tiny_config("pixel_baseline")).train()
+    with pytest.raises(ValueError, match="loss.lambda_sky"):
+        obj(no_sky, sample)
+    missing = dataclasses.replace(sample, targets=sample.targets.select([0, 1, 2]), novel=sample.novel[:3])
+    with pytest.raises(ValueError, match="sample.targets"):
+        obj(model, missing)
+    with pytest.raises(ValueError, match="sky_min_depth"):
+        LossConfig(sky_min_depth=0.0)
+    with pytest.raises(ValueError, match="lambda_sky"):
+        LossConfig(lambda_sky=-1.0)
