@@ -105,9 +105,13 @@ class LossConfig:
     G_final's alpha to 0 at input pixels whose pseudo depth is at least ``sky_min_depth``, so the sky head, not
     Gaussians at the far value, paints what the depth network calls sky (Street Gaussians' sky mask loss,
     without a segmentation network). 0 (default) leaves it out, as the paper has no sky."""
+    lambda_sky_rgb: float = 0.0
+    """Weight of the sky-colour term (needs ``model.sky``): the mean L1 between the predicted sky alone and the
+    input images at the same pixels as ``lambda_sky``. It trains the sky head where the inputs see sky, without
+    touching the Gaussians (which keep painting the inputs' sky). 0 (default) leaves it out."""
     sky_min_depth: float = 100.0
-    """Input pixels with pseudo depth at or beyond this [m] count as sky for ``lambda_sky`` (default: the far
-    clip of the paper's depth range; the pseudo depth puts sky at 200 m)."""
+    """Input pixels with pseudo depth at or beyond this [m] count as sky for ``lambda_sky`` and ``lambda_sky_rgb``
+    (default: the far clip of the paper's depth range; the pseudo depth puts sky at 200 m)."""
     lpips_required: bool = False
     """Raise when LPIPS is unavailable instead of dropping its terms with a warning."""
     vgg_weights: str | None = None
@@ -116,7 +120,7 @@ class LossConfig:
     def __post_init__(self) -> None:
         check_fields(self)
         for name in ("lambda_lpips", "lambda_comp", "lambda_comp_lpips", "lambda_comp_depth", "learned_mask_weight",
-                     "lambda_sky"):
+                     "lambda_sky", "lambda_sky_rgb"):
             if not 0 <= getattr(self, name) < float("inf"):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {getattr(self, name)!r}")
         if self.comp_off_last < 0:

@@ -19,7 +19,8 @@
 - ``loss.lambda_sky`` (with ``model.sky``) adds the mean BCE pushing G_final's alpha to 0 at the input views'
   pixels whose pseudo depth is at least ``loss.sky_min_depth`` (:func:`sky_alpha_term`; the re-rendered input
   targets' alpha, matched to the inputs by pose), so the full L1 there trains the sky head rather than Gaussians
-  left at the pseudo depth's far value.
+  left at the pseudo depth's far value. ``loss.lambda_sky_rgb`` adds the mean L1 of the sky alone against the
+  input images at the same pixels (:func:`sky_rgb_term`), which trains the sky head and leaves the Gaussians be.
 - A row with a learned mask head adds ``loss.learned_mask_weight * BCE(head logits, oracle error mask of G_base)``.
 """
 
@@ -98,18 +99,34 @@ def input_target_indices(sample: Sample) -> list[int]:
     return index
 
 
+def input_sky_pixels(sample: Sample, min_depth: float) -> torch.Tensor:
+    """Input pixels [V_in, H, W] whose pseudo depth is at least ``min_depth`` [m]: sky to the depth network."""
+    if sample.pseudo_depth is None:
+        raise ValueError("sample.pseudo_depth: loss.lambda_sky and loss.lambda_sky_rgb find the sky from the input "
+                         "views' pseudo depth, got None")
+    return sample.pseudo_depth >= min_depth
+
+
 def sky_alpha_term(full: Render, sample: Sample, min_depth: float) -> torch.Tensor:
     """Mean BCE of G_final's alpha towards 0 over input pixels whose pseudo depth is at least ``min_depth`` [m]
     (0 when there are none); ``full`` is G_final rendered at ``sample.targets``."""
-    if sample.pseudo_depth is None:
-        raise ValueError("sample.pseudo_depth: loss.lambda_sky finds the sky from the input views' pseudo depth, got None")
-    sky = sample.pseudo_depth >= min_depth
+    sky = input_sky_pixels(sample, min_depth)
     alpha = full.alpha[input_target_indices(sample)].float()[sky]
     if alpha.numel() == 0:
         return full.alpha.sum() * 0.0
     # BCE(alpha, 0) = -log(1 - alpha), written out (F.binary_cross_entropy refuses CUDA autocast); alpha is
     # kept below 1 - 1e-6 so a fully opaque pixel's gradient stays finite (torch's BCE caps the log instead).
     return -torch.log1p(-alpha.clamp(max=1.0 - 1e-6)).mean()
+
+
+def sky_rgb_term(sky_model, sample: Sample, min_depth: float) -> torch.Tensor:
+    """Mean L1 over pixels and channels between the sky alone (a :class:`focusgs_warp.model.sky.Sky`) and the
+    input images at input pixels whose pseudo depth is at least ``min_depth`` [m] (0 when there are none)."""
+    sky = input_sky_pixels(sample, min_depth)
+    colour = sky_model.at(sample.inputs)
+    if not bool(sky.any()):
+        return colour.sum() * 0.0
+    return (colour[sky] - sample.inputs.images[sky].to(colour.dtype)).abs().mean()
 
 
 class Objective:
@@ -144,8 +161,8 @@ class Objective:
         full = recon.render(sample.targets)
         kwargs = self._comp_inputs(model, recon, sample, full) if recon.extra is not None and self.comp_on() else {}
         terms = self.loss(full.rgb, sample.targets.images, **kwargs)
-        if self.loss.config.lambda_sky > 0:
-            terms = self._sky_term(recon, sample, full, terms)
+        if self.loss.config.lambda_sky > 0 or self.loss.config.lambda_sky_rgb > 0:
+            terms = self._sky_terms(recon, sample, full, terms)
         if recon.mask_logits is not None:
             terms = self._learned_mask_term(model, recon, sample, terms)
         return terms
@@ -174,14 +191,20 @@ class Objective:
         return dict(comp_rgb=extra.rgb[:n_t], comp_target_rgb=targets.images, comp_depth=extra.depth[n_t:],
                     ambiguity_mask=masks, depth_mask=mask, **depth_in)
 
-    def _sky_term(self, recon, sample: Sample, full: Render, terms: dict) -> dict:
-        """``loss.lambda_sky`` times :func:`sky_alpha_term`, added to the total as ``sky_alpha``."""
+    def _sky_terms(self, recon, sample: Sample, full: Render, terms: dict) -> dict:
+        """``loss.lambda_sky`` times :func:`sky_alpha_term` (``sky_alpha``) and ``loss.lambda_sky_rgb`` times
+        :func:`sky_rgb_term` (``sky_rgb``), each added to the total when its weight is > 0."""
+        cfg = self.loss.config
         if recon.sky is None:
-            raise ValueError("loss.lambda_sky: the sky-opacity term needs a predicted sky (model.sky), got none; "
-                             "without one the pixels it clears would render black")
-        term = sky_alpha_term(full, sample, self.loss.config.sky_min_depth)
-        terms = dict(terms, sky_alpha=term)
-        terms["total"] = terms["total"] + self.loss.config.lambda_sky * term
+            raise ValueError("loss.lambda_sky, loss.lambda_sky_rgb: the sky terms need a predicted sky (model.sky), "
+                             "got none; without one the pixels the opacity term clears would render black")
+        terms = dict(terms)
+        if cfg.lambda_sky > 0:
+            terms["sky_alpha"] = sky_alpha_term(full, sample, cfg.sky_min_depth)
+            terms["total"] = terms["total"] + cfg.lambda_sky * terms["sky_alpha"]
+        if cfg.lambda_sky_rgb > 0:
+            terms["sky_rgb"] = sky_rgb_term(recon.sky, sample, cfg.sky_min_depth)
+            terms["total"] = terms["total"] + cfg.lambda_sky_rgb * terms["sky_rgb"]
         return terms
 
     def _learned_mask_term(self, model, recon, sample: Sample, terms: dict) -> dict:

@@ -272,3 +272,41 @@ def test_sky_term_enters_the_loss_and_needs_a_sky_and_the_inputs_among_the_targe
         LossConfig(sky_min_depth=0.0)
     with pytest.raises(ValueError, match="lambda_sky"):
         LossConfig(lambda_sky=-1.0)
+
+
+def test_sky_rgb_term_is_the_l1_of_the_sky_alone_on_far_pseudo_depth_and_trains_only_the_sky_head():
+    """sky_rgb_term: mean |sky colour - input image| over the input pixels with pseudo depth >= sky_min_depth,
+    checked against the sky's colour evaluated by hand on each pixel's ray; in the objective its gradient
+    reaches the sky head and not the pixel branch's Gaussian head."""
+    import math
+
+    from focusgs_warp.model.sky import Sky, SkyConfig, sh_basis
+    from focusgs_warp.train.objective import sky_rgb_term
+
+    sample = _sky_sample()
+    sky = Sky(coeffs=torch.randn(9, 3, generator=torch.Generator().manual_seed(5)), degree=2)
+    errs = []
+    for v in range(6):
+        K, vm = sample.inputs.Ks[v].double(), sample.inputs.viewmats[v].double()
+        R = vm[:3, :3]
+        for y, x in (sample.pseudo_depth[v] >= 100.0).nonzero().tolist():
+            ray_cam = torch.linalg.solve(K, torch.tensor([x + 0.5, y + 0.5, 1.0], dtype=torch.float64))
+            d = R.T @ ray_cam
+            d = d / d.norm()
+            colour = torch.sigmoid(sh_basis(d.float()[None], 2) @ sky.coeffs)[0]
+            errs += (colour - sample.inputs.images[v, y, x]).abs().tolist()
+    expect = sum(errs) / len(errs)
+    assert math.isclose(float(sky_rgb_term(sky, sample, 100.0)), expect, rel_tol=1e-4)
+    assert float(sky_rgb_term(sky, sample, 1000.0)) == 0.0
+
+    cfg = dataclasses.replace(tiny_config("pixel_baseline"), sky=SkyConfig())
+    torch.manual_seed(0)
+    model = FocusGS(cfg).train()
+    recon = model(sample)
+    plain = Objective(FocusGSLoss(NO_LPIPS)).terms(model, recon, sample)
+    terms = Objective(FocusGSLoss(dataclasses.replace(NO_LPIPS, lambda_sky_rgb=2.0))).terms(model, recon, sample)
+    assert "sky_alpha" not in terms
+    torch.testing.assert_close(terms["total"], plain["total"] + 2.0 * terms["sky_rgb"])
+    terms["sky_rgb"].backward()
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.pixel.head.parameters())
+    assert model.sky.mlp[-1].weight.grad.abs().sum() > 0
