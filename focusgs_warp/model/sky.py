@@ -40,12 +40,17 @@ class SkyConfig:
     """Spherical-harmonic degree of the sky's colour over directions, 0 (one colour) to 2."""
     hidden: int = 64
     """Width of the MLP's hidden layer."""
+    detach_features: bool = False
+    """Read the backbone level without passing the sky's gradient back into the backbone (the head alone learns
+    the sky). Off by default (the head and the backbone train together)."""
 
     def __post_init__(self) -> None:
         check_fields(self)
         if not isinstance(self.sh_degree, int) or isinstance(self.sh_degree, bool) or not 0 <= self.sh_degree <= MAX_DEGREE:
             raise ValueError(f"sh_degree: expected an integer in [0, {MAX_DEGREE}], got {self.sh_degree!r}")
         check_positive_int("hidden", self.hidden)
+        if not isinstance(self.detach_features, bool):
+            raise ValueError(f"detach_features: expected true or false, got {self.detach_features!r}")
 
     @property
     def num_coeffs(self) -> int:
@@ -104,6 +109,8 @@ class SkyHead(nn.Module):
 
     def forward(self, features: torch.Tensor) -> Sky:
         """``features`` [V, C, h, w] (one level of the backbone for the sample's views)."""
+        if self.config.detach_features:
+            features = features.detach()
         pooled = features.float().mean(dim=(0, 2, 3))
         coeffs = self.mlp(pooled).float().view(self.config.num_coeffs, 3)
         return Sky(coeffs=coeffs, degree=self.config.sh_degree)

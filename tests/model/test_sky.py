@@ -113,6 +113,23 @@ def test_head_starts_grey_and_learns_from_the_uncovered_pixels():
         SkyConfig(hidden=0)
 
 
+def test_detached_features_keep_the_sky_gradient_out_of_the_backbone():
+    """``detach_features``: the sky's loss trains the head's weights but sends nothing into its input features;
+    without it the features get gradient (the head's first layer is random, the last zero: a few steps of SGD
+    on the last layer make it non-zero first)."""
+    for detach in (False, True):
+        torch.manual_seed(0)
+        head = SkyHead(8, SkyConfig(detach_features=detach))
+        with torch.no_grad():
+            head.mlp[-1].weight.normal_()
+        feats = torch.randn(6, 8, 4, 5, requires_grad=True)
+        (head(feats).at(_views()) - 1.0).abs().mean().backward()
+        assert head.mlp[0].weight.grad.abs().sum() > 0
+        assert (feats.grad is None) == detach, detach
+    with pytest.raises(ValueError, match="detach_features"):
+        SkyConfig(detach_features="yes")
+
+
 def test_model_with_a_sky_trains_it_and_renders_over_it():
     """``model.sky`` adds the head (and only then: old checkpoints have no sky keys); the training loss reaches
     it, and the model's render is the Gaussians over the sky."""
