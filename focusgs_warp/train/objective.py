@@ -85,17 +85,22 @@ def novel_indices(sample: Sample) -> list[int]:
 
 
 def input_target_indices(sample: Sample) -> list[int]:
-    """For each input view, the index of the target that re-renders it (not novel, same pose); an error when
-    one has none."""
+    """For each input view, the index of the target that re-renders it (not novel, same Ks and viewmat); an
+    error when one has none. All pairs are compared at once with one host read (no sync per pair on CUDA)."""
+    ins, tgt = sample.inputs, sample.targets
+    if len(sample.novel) != tgt.count:
+        raise ValueError(f"sample.novel: loss.lambda_sky needs a novel flag per target ({tgt.count}), got "
+                         f"{len(sample.novel)}")
+    same_pose = (tgt.viewmats[None] - ins.viewmats[:, None]).abs().flatten(2).amax(-1) <= 1e-5
+    same_k = (tgt.Ks[None] - ins.Ks[:, None]).abs().flatten(2).amax(-1) <= 1e-3
+    not_novel = torch.tensor([not n for n in sample.novel], dtype=torch.bool)
+    match = (same_pose & same_k).cpu() & not_novel[None]  # [V_in, V_t]
     index = []
-    for i in range(sample.inputs.count):
-        same = [j for j, is_novel in enumerate(sample.novel) if not is_novel
-                and torch.allclose(sample.targets.viewmats[j], sample.inputs.viewmats[i], atol=1e-5)
-                and torch.allclose(sample.targets.Ks[j], sample.inputs.Ks[i], atol=1e-3)]
-        if not same:
+    for i, row in enumerate(match.tolist()):
+        if not any(row):
             raise ValueError(f"sample.targets: loss.lambda_sky needs every input view among the targets (flagged not "
                              f"novel, same Ks and viewmat), input {i} has none")
-        index.append(same[0])
+        index.append(row.index(True))
     return index
 
 

@@ -268,6 +268,8 @@ def test_sky_term_enters_the_loss_and_needs_a_sky_and_the_inputs_among_the_targe
     missing = dataclasses.replace(sample, targets=sample.targets.select([0, 1, 2]), novel=sample.novel[:3])
     with pytest.raises(ValueError, match="sample.targets"):
         obj(model, missing)
+    with pytest.raises(ValueError, match="sample.novel"):
+        obj(model, dataclasses.replace(sample, novel=[]))
     with pytest.raises(ValueError, match="sky_min_depth"):
         LossConfig(sky_min_depth=0.0)
     with pytest.raises(ValueError, match="lambda_sky"):
