@@ -23,7 +23,6 @@ import json
 import math
 
 import torch
-import torch.nn.functional as F
 
 
 def _psnr(mses: list[torch.Tensor]) -> float | None:
@@ -41,6 +40,7 @@ def _sh2_fit(dirs: torch.Tensor, colour: torch.Tensor) -> torch.Tensor:
 def sky_error(checkpoint: str, every: int = 4) -> dict:
     from focusgs_warp.data.registry import open_dataset
     from focusgs_warp.model.sky import ray_directions
+    from focusgs_warp.ops.ambiguity import dilate_mask
     from focusgs_warp.restore import model_from_checkpoint
 
     model, cfg, _ = model_from_checkpoint(checkpoint)
@@ -67,7 +67,7 @@ def sky_error(checkpoint: str, every: int = 4) -> dict:
             if not bool(sky.any()):
                 continue
             dirs = ray_directions(targets.Ks, targets.viewmats, targets.height, targets.width)
-            inner = -F.max_pool2d(-sky.float()[:, None], 5, 1, 2)[:, 0] > 0.5
+            inner = ~dilate_mask(~sky, kernel_size=5)  # sky pixels with no surface in their 5 x 5 window
             acc["sh2_fit_on_gt_sky"].append(_sh2_fit(dirs[sky], targets.images[sky]))
             if bool(inner.any()):
                 acc["sh2_fit_on_inner_gt_sky"].append(_sh2_fit(dirs[inner], targets.images[inner]))
