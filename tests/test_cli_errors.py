@@ -45,7 +45,8 @@ def test_config_errors(tmp_path, capsys):
     for override, needle in (("model.ambiguity.kernel_size=4", "model.ambiguity.kernel_size: expected an odd"),
                              ("model.ambiguity.depth_range=[100, 0]", "model.ambiguity.depth_range: expected min < max"),
                              ("model.pixel.num_views=5", "model.pixel.num_views: expected >= 6"),
-                             ("row=xyz", "row: expected one of")):
+                             ("row=xyz", "row: expected one of"),
+                             ("loss.lambda_sky_rgb=1", "model.sky: loss.lambda_sky_rgb=1.0 needs a predicted sky")):
         _one_line_error(capsys, ["train", "--row", "focusgs", "--scale", "tiny", override], needle)
     _one_line_error(capsys, ["train", "--row", "focusgs"], "--row and --scale")
     _one_line_error(capsys, ["train"], "no config", "--config FILE")

@@ -25,6 +25,10 @@ def check_run_config(cfg) -> None:
                           f"{cameras} input cameras per sample), got {cfg.model.pixel.num_views}")
     if cfg.data.resolution is not None and min(cfg.data.resolution) < 16:
         raise ConfigError(f"data.resolution: expected [H, W] with H, W >= 16, got {list(cfg.data.resolution)}")
+    sky_terms = [f"loss.{name}={getattr(cfg.loss, name)}" for name in ("lambda_sky", "lambda_sky_rgb")
+                 if getattr(cfg.loss, name) > 0]
+    if sky_terms and cfg.model.sky is None:
+        raise ConfigError(f"model.sky: {', '.join(sky_terms)} needs a predicted sky (e.g. model.sky={{}}), got none")
 
 
 __all__ = ["RIG_CAMERAS", "check_run_config"]
