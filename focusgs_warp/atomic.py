@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 
 
 def umask_mode(mode: int) -> int:
@@ -13,4 +14,21 @@ def umask_mode(mode: int) -> int:
     return mode & ~mask
 
 
-__all__ = ["umask_mode"]
+def write_bytes_atomic(path: str, data: bytes) -> str:
+    """Write ``data`` to ``path`` via a temp file in the same folder and ``os.replace`` (a reader never sees
+    a partial file); the folder is created if needed. Returns ``path``."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.splitext(path)[1])
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, umask_mode(0o666))  # mkstemp creates 0600
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return path
+
+
+__all__ = ["umask_mode", "write_bytes_atomic"]

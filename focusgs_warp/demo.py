@@ -6,7 +6,8 @@
    ``focusgs train`` with the command recorded in ``docs/demo_checkpoint.md``).
 4. Render the 12 novel views (PNGs + GIF), print PSNR / SSIM / PCC on all 18 and the novel 12, the
    Gaussian counts and the latency, and write the Gaussians to USD (G_base and G_comp as separate
-   prims, with the six input cameras, validated) and PLY.
+   prims, with the six input cameras and, for a model with ``model.sky``, the sky as a DomeLight with its
+   lat-long PNG; validated) and PLY (Gaussians only).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from focusgs_warp.eval.cli_render import save_views
 from focusgs_warp.eval.compare import save_compare
 from focusgs_warp.eval.evaluate import evaluate_sample
 from focusgs_warp.io import Cameras, export_gaussians, export_ply, validate_stage
+from focusgs_warp.io.usd_sky import sky_texture_path
 from focusgs_warp.precision import autocast, check_precision, configure
 from focusgs_warp.restore import default_device, model_from_checkpoint
 
@@ -72,10 +74,11 @@ def main(args) -> int:
     save_views(rgb, views.names, os.path.join(args.out, "novel"))
     save_compare(recon, sample, os.path.join(args.out, "compare.png"))
     usd = export_gaussians(recon.parts(), os.path.join(args.out, "reconstruction.usdc"),
-                           cameras=Cameras.from_views(sample.inputs))
+                           cameras=Cameras.from_views(sample.inputs), sky=recon.sky)
     problems = validate_stage(usd)
     ply = export_ply(recon.gaussians, os.path.join(args.out, "reconstruction.ply"))
-    print(f"[4/4] wrote {usd} ({'valid' if not problems else problems}) and {ply}")
+    sky = f", its sky {sky_texture_path(usd)}" if recon.sky is not None else ""
+    print(f"[4/4] wrote {usd} ({'valid' if not problems else problems}){sky} and {ply}")
     _print_metrics(row)
     print(f"done in {time.perf_counter() - start:.1f} s on {device}")
     return 0

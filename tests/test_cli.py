@@ -69,6 +69,36 @@ def test_demo_reconstructs_with_the_shipped_checkpoint(tmp_path):
     assert import_ply(str(out / "reconstruction.ply")).count == sum(g.count for g in parts.values())
 
 
+def test_demo_exports_the_sky_of_a_model_with_one(tmp_path, tiny_dataset):
+    """A checkpoint with ``model.sky`` gives the demo's USD stage a DomeLight and its lat-long PNG, baked from
+    the sky the demo's renders show (the zenith texel against the sky head's colour straight up)."""
+    import cv2
+    import torch
+
+    from focusgs_warp.demo import build_sample
+    from focusgs_warp.io import validate_stage
+    from focusgs_warp.restore import model_from_checkpoint
+    from pxr import Usd, UsdLux
+    from tiny_model import tiny_train_args
+
+    run = tmp_path / "run"
+    assert main(tiny_train_args(tiny_dataset, str(run), "trainer.max_steps=1", "model.sky={}")) == 0
+    ckpt = str(run / "checkpoints" / "step_00000001.pt")
+    out = tmp_path / "demo"
+    assert main(["demo", "--checkpoint", ckpt, "--out", str(out), "--device", "cpu"]) == 0
+    usd_path = out / "reconstruction.usdc"
+    assert validate_stage(str(usd_path)) == []
+    stage = Usd.Stage.Open(str(usd_path))
+    light = UsdLux.DomeLight(stage.GetPrimAtPath("/World/Sky"))
+    assert light and light.GetTextureFileAttr().Get().resolvedPath == str(out / "reconstruction_sky.png")
+    texture = cv2.imread(str(out / "reconstruction_sky.png"))[..., ::-1]
+    model, _, _ = model_from_checkpoint(ckpt)
+    _, sample = build_sample(str(tmp_path / "again"), 101, (24, 40), "cpu")
+    with torch.no_grad():
+        zenith = model.eval()(sample).sky.colour(torch.tensor([0.0, 0.0, 1.0]))
+    assert (abs(texture[0].astype(float) / 255 - zenith.numpy()) <= 1 / 255).all()
+
+
 def test_the_parser_imports_only_the_command_on_the_line():
     """``focusgs --help`` imports no command module (nor torch); ``focusgs eval ...`` imports eval's only."""
     code = ("import sys; from focusgs_warp.cli import build_parser; build_parser(sys.argv[1:]); "

@@ -7,6 +7,7 @@ Stage layout (Z up, metersPerUnit 1, defaultPrim ``/World``)::
                                 so a viewer can toggle the targeted completion
     /World/Preview              Xform: optional UsdGeom.Points per part (drawn by stock tools)
     /World/Cameras/<name>       UsdGeom.Camera per input view
+    /World/Sky                  optional UsdLux.DomeLight: the predicted sky as a lat-long PNG beside the file
 
 Conversions at this boundary (docs/conventions.md, shared/reference/usd_and_ply.md):
 quaternions wxyz -> Gf.Quatf memory (i, j, k, real); scales and opacities are stored linear; colours
@@ -33,7 +34,10 @@ from focusgs_warp.io.usd_checks import validate_stage as _validate
 from focusgs_warp.io.usd_open import UsdReadError
 from focusgs_warp.io.usd_open import open_stage as open_checked
 from focusgs_warp.io.usd_open import pxr_message
+from focusgs_warp.io.usd_sky import DEFAULT_WIDTH as DEFAULT_SKY_WIDTH
+from focusgs_warp.io.usd_sky import write_sky
 from focusgs_warp.model.gaussians import Gaussians
+from focusgs_warp.model.sky import Sky
 
 SH_C0 = 0.28209479177387814
 """Degree-0 real spherical-harmonic basis value: colour = 0.5 + SH_C0 * dc."""
@@ -177,7 +181,7 @@ def save_stage_atomic(stage, path) -> str:
 
 # --------------------------------------------------------------------------------------------- export
 def export_gaussians(gaussians: Gaussians | Mapping[str, Gaussians], path, *, cameras: Cameras | None = None,
-                     preview_points: bool = False) -> str:
+                     preview_points: bool = False, sky=None, sky_width: int = DEFAULT_SKY_WIDTH) -> str:
     """Write Gaussians (one set, or named parts such as ``{"Base": g_base, "Completion": g_comp}``).
 
     Args:
@@ -186,6 +190,9 @@ def export_gaussians(gaussians: Gaussians | Mapping[str, Gaussians], path, *, ca
         path: ``.usdc`` / ``.usd`` (crate, fast) or ``.usda`` (text, for debugging).
         cameras: optional input cameras, written as ``/World/Cameras/<name>``.
         preview_points: also write ``/World/Preview/<name>`` UsdGeom.Points for tools without splats.
+        sky: optional predicted sky (a ``model.sky.Sky``, e.g. ``Reconstruction.sky``), written as the DomeLight
+            ``/World/Sky`` with a ``sky_width`` x ``sky_width / 2`` lat-long PNG beside ``path``
+            (``focusgs_warp.io.usd_sky``).
     Returns:
         the path written (atomically).
     """
@@ -193,6 +200,8 @@ def export_gaussians(gaussians: Gaussians | Mapping[str, Gaussians], path, *, ca
     parts = _parts("gaussians", gaussians)
     if cameras is not None and not isinstance(cameras, Cameras):
         raise TypeError(f"cameras: expected a Cameras, got {type(cameras).__name__}")
+    if sky is not None and not isinstance(sky, Sky):
+        raise TypeError(f"sky: expected a focusgs_warp.model.sky.Sky or None, got {type(sky).__name__}")
     from pxr import Usd
 
     stage = _new_stage()
@@ -200,6 +209,8 @@ def export_gaussians(gaussians: Gaussians | Mapping[str, Gaussians], path, *, ca
     if cameras is not None:
         write_cameras(stage, cameras, prim_names(cameras.names, cameras.count, "Camera"),
                        Usd.TimeCode.Default())
+    if sky is not None:
+        write_sky(stage, sky, path, width=sky_width)
     return save_stage_atomic(stage, path)
 
 
@@ -352,7 +363,7 @@ def import_gaussians(path, *, time_code: float | None = None) -> dict[str, Gauss
 
 def sequence_time_codes(path) -> list[float]:
     """The time codes at which a stage's Gaussian positions are sampled (empty for a static stage)."""
-    from pxr import Usd, UsdVol
+    from pxr import UsdVol
 
     stage = open_stage(path)
     times: set[float] = set()

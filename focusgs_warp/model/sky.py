@@ -12,7 +12,8 @@ goes through a 2-layer MLP to real spherical-harmonic coefficients of degree ``s
 a ray's colour is ``sigmoid(sum_k c_k Y_k(d))`` for its unit world direction d (world z up, so the degree-1
 terms already give the vertical gradient of a clear sky). The last layer starts at zero, so an untrained sky is
 uniform grey (0.5). It is rendered behind every G_final render (``decoder.render(..., sky=)``), never behind
-the renders of G_comp alone, and it is not a Gaussian: exports (PLY, USD) hold only the Gaussians.
+the renders of G_comp alone, and it is not a Gaussian: PLY holds only the Gaussians, the USD export writes the
+sky as a DomeLight with a lat-long texture (``focusgs_warp.io.usd_sky``).
 """
 
 from __future__ import annotations
