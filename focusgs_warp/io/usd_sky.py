@@ -84,4 +84,71 @@ def write_sky(stage, sky, usd_path, *, width: int = DEFAULT_WIDTH) -> str:
     return png
 
 
-__all__ = ["SKY", "DEFAULT_WIDTH", "latlong_directions", "sky_texture", "sky_texture_path", "write_sky"]
+class LatLongSky:
+    """A sky read back from a stage: a lat-long texture and the dome's orientation, with the ``colour(dirs)`` of
+    ``model.sky.Sky`` (bilinear in the texture; its first and last columns are the same meridian, longitude +-pi),
+    so the viewer composites either alike.
+
+    Args:
+        texture: ``[H, W, 3]`` float colour in [0, 1] (OpenEXR lat-long layout, W = 2 H).
+        dome_to_world: ``[3, 3]`` rotation taking the dome's local directions (pole +Y) to world directions.
+    """
+
+    def __init__(self, texture: torch.Tensor, dome_to_world: torch.Tensor) -> None:
+        if texture.dim() != 3 or texture.shape[-1] != 3 or texture.shape[0] < 2 or texture.shape[1] < 2:
+            raise ValueError(f"texture: expected [H, W, 3] with H, W >= 2, got {list(texture.shape)}")
+        if tuple(dome_to_world.shape) != (3, 3):
+            raise ValueError(f"dome_to_world: expected a [3, 3] rotation, got {list(dome_to_world.shape)}")
+        self.texture = texture.float()
+        self.dome_to_world = dome_to_world.float()
+
+    def colour(self, dirs: torch.Tensor) -> torch.Tensor:
+        """``[..., 3]`` colour of unit world directions ``dirs`` [..., 3] (the inverse of :func:`latlong_directions`)."""
+        tex = self.texture.to(dirs.device)
+        local = dirs.float() @ self.dome_to_world.to(dirs.device)  # world -> dome: R^T d, as a row vector d R
+        h, w = tex.shape[:2]
+        lat = torch.asin(local[..., 1].clamp(-1.0, 1.0))
+        lon = torch.atan2(local[..., 0], local[..., 2])
+        y = (0.5 - lat / math.pi) * (h - 1)
+        x = (0.5 - lon / (2.0 * math.pi)) * (w - 1)
+        y0 = y.floor().clamp(0, h - 2)
+        x0 = x.floor().clamp(0, w - 2)
+        fy, fx = (y - y0).clamp(0, 1)[..., None], (x - x0).clamp(0, 1)[..., None]
+        y0, x0 = y0.long(), x0.long()
+        top = tex[y0, x0] * (1 - fx) + tex[y0, x0 + 1] * fx
+        bottom = tex[y0 + 1, x0] * (1 - fx) + tex[y0 + 1, x0 + 1] * fx
+        return top * (1 - fy) + bottom * fy
+
+
+def read_sky(stage):
+    """The first lat-long ``UsdLux.DomeLight`` of ``stage`` as a :class:`LatLongSky`, or None when it has none.
+
+    Raises ValueError naming the light and the file when its texture cannot be found or read."""
+    import cv2
+    from pxr import Usd, UsdGeom, UsdLux
+
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdLux.DomeLight):
+            continue
+        light = UsdLux.DomeLight(prim)
+        if light.GetTextureFormatAttr().Get() not in (UsdLux.Tokens.latlong, UsdLux.Tokens.automatic):
+            continue
+        asset = light.GetTextureFileAttr().Get()
+        if asset is None or not asset.path:
+            continue
+        path = asset.resolvedPath
+        image = cv2.imread(path, cv2.IMREAD_UNCHANGED) if path else None
+        if image is None or image.ndim != 3 or image.shape[2] < 3:
+            raise ValueError(f"{prim.GetPath()}: its texture {asset.path!r} is missing or not an RGB image "
+                             f"(resolved to {path or 'nothing'!r})")
+        scale = 1.0 / 255.0 if image.dtype == np.uint8 else 1.0 / 65535.0 if image.dtype == np.uint16 else 1.0
+        texture = torch.from_numpy(np.ascontiguousarray(image[..., 2::-1]).astype(np.float32) * scale)
+        m = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default())
+        rows = np.array([[m[i][j] for j in range(3)] for i in range(3)], dtype=np.float64)  # row-vector convention
+        u, _, vt = np.linalg.svd(rows.T)  # column-vector linear part, scale and shear dropped
+        return LatLongSky(texture, torch.from_numpy(u @ vt))
+    return None
+
+
+__all__ = ["SKY", "DEFAULT_WIDTH", "LatLongSky", "latlong_directions", "read_sky", "sky_texture", "sky_texture_path",
+           "write_sky"]

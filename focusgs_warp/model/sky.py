@@ -87,7 +87,7 @@ class Sky:
 
     def colour(self, dirs: torch.Tensor) -> torch.Tensor:
         """``[..., 3]`` colour in (0, 1) of unit world directions ``dirs`` [..., 3]."""
-        return torch.sigmoid(sh_basis(dirs.float(), self.degree) @ self.coeffs.float())
+        return torch.sigmoid(sh_basis(dirs.float(), self.degree) @ self.coeffs.float().to(dirs.device))
 
     def at(self, views) -> torch.Tensor:
         """``[V, H, W, 3]`` sky colour behind every pixel of ``views`` (a ``Views``)."""

@@ -2,7 +2,8 @@
 
 - USD (``focusgs demo`` / ``focusgs export``): every ``ParticleField3DGaussianSplat`` prim; prims named
   ``Base`` / ``Completion`` / ``Volume`` become G_base / G_comp / G_vol, any other name joins an unsplit
-  "Gaussians" part. ``/World/Cameras/*`` become frusta (without images: USD stores none).
+  "Gaussians" part. ``/World/Cameras/*`` become frusta (without images: USD stores none). A lat-long DomeLight
+  (the exported sky, ``io.usd_sky``) is drawn behind the rasterizer panel's RGB image.
 - INRIA PLY: one unsplit part (``focusgs demo`` writes G_final there).
 - A checkpoint and a dataset sample: the model is run, and the scene also gets the input images, the
   lifted ray segments (from the reconstruction's query mask and depth) and the sampled queries.
@@ -12,7 +13,9 @@ Bad input raises ValueError / FileNotFoundError with one line that names the pat
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import warnings
 
 import numpy as np
 import torch
@@ -21,6 +24,7 @@ from focusgs_warp.data.registry import at_root, open_dataset
 from focusgs_warp.io import import_gaussians, import_ply
 from focusgs_warp.io.usd import open_stage
 from focusgs_warp.io.usd_cameras import OPENCV_TO_USD_CAMERA, Cameras
+from focusgs_warp.io.usd_sky import read_sky
 from focusgs_warp.model.gaussians import Gaussians
 from focusgs_warp.ops.lifting import lift_segments
 from focusgs_warp.restore import model_from_checkpoint
@@ -54,7 +58,18 @@ def load_path(path) -> ViewerScene:
         part = PRIM_PARTS.get(prim_path.rsplit("/", 1)[-1].lower(), Part.OTHER)
         grouped.setdefault(part, []).append(g)
     parts = {p: (gs[0] if len(gs) == 1 else Gaussians.cat(gs)) for p in Part for gs in [grouped.get(p)] if gs}
-    return ViewerScene(parts=parts, cameras=read_usd_cameras(path), title=os.path.basename(path))
+    return ViewerScene(parts=parts, cameras=read_usd_cameras(path), title=os.path.basename(path),
+                       sky=_read_usd_sky(path))
+
+
+def _read_usd_sky(path):
+    """The stage's lat-long DomeLight (``io.usd_sky.read_sky``), or None; a texture that cannot be read is
+    reported as a warning and the scene shows black behind the Gaussians."""
+    try:
+        return read_sky(open_stage(path))
+    except ValueError as e:
+        warnings.warn(f"{path}: the sky is left out: {e}", stacklevel=3)
+        return None
 
 
 def read_usd_cameras(path) -> Cameras | None:
@@ -124,8 +139,9 @@ def scene_from_reconstruction(recon, sample, config, *, title: str = "", max_seg
         seg = lift_segments(recon.depth.detach().cpu().float(), mask, views.Ks.detach().cpu().float(),
                             views.viewmats.detach().cpu().float(), kappa_rel=amb.kappa_rel, kappa_abs=amb.kappa_abs)
         segments = torch.stack([seg.p0, seg.p1], dim=1)
+    sky = None if recon.sky is None else dataclasses.replace(recon.sky, coeffs=recon.sky.coeffs.detach().cpu())
     return ViewerScene(parts=parts, cameras=Cameras.from_views(views.to("cpu")), images=cpu(views.images),
-                       segments=segments, queries=cpu(recon.anchors), title=title)
+                       segments=segments, queries=cpu(recon.anchors), title=title, sky=sky)
 
 
 def scene_from_checkpoint(checkpoint: str, *, data: str | None = None, split: str | None = None, index: int = 0,

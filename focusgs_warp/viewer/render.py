@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from focusgs_warp.model.gaussians import Gaussians
+from focusgs_warp.model.sky import ray_directions
 from focusgs_warp.ops import rasterize
 
 
@@ -60,17 +61,17 @@ def viewer_camera(wxyz, position, fov_y: float, width: int, height: int) -> tupl
     return np.linalg.inv(c2w), K
 
 
-def colorize(out, mode: RenderMode) -> np.ndarray:
-    """uint8 RGB [H, W, 3] of view 0 of a RasterOutput in ``mode``."""
+def colorize(rgb: torch.Tensor, alpha: torch.Tensor, expected_depth: torch.Tensor, mode: RenderMode) -> np.ndarray:
+    """uint8 RGB [H, W, 3] of one rendered view (``rgb`` [H, W, 3], ``alpha`` and ``expected_depth`` [H, W]) in
+    ``mode``."""
     import cv2
 
     if mode is RenderMode.RGB:
-        img = out.rgb[0].clamp(0, 1).cpu().numpy()
-        return (img * 255).round().astype(np.uint8)
-    alpha = out.alpha[0].cpu().numpy()
+        return (rgb.clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
+    alpha = alpha.cpu().numpy()
     if mode is RenderMode.ALPHA:
         return np.repeat((np.clip(alpha, 0, 1) * 255).round().astype(np.uint8)[..., None], 3, axis=-1)
-    depth = out.expected_depth[0].cpu().numpy()
+    depth = expected_depth.cpu().numpy()
     valid = alpha > 0.05
     if not valid.any():
         return np.zeros((*depth.shape, 3), np.uint8)
@@ -91,18 +92,31 @@ class Frame:
 
 
 def render_frame(gaussians: Gaussians | None, viewmat: np.ndarray, K: np.ndarray, width: int, height: int,
-                 mode: RenderMode, *, device: torch.device) -> Frame:
-    """Render ``gaussians`` (on ``device``) from one camera; black when there are none."""
+                 mode: RenderMode, *, device: torch.device, sky=None) -> Frame:
+    """Render ``gaussians`` (on ``device``) from one camera; black where nothing covers a pixel.
+
+    ``sky`` (anything with ``colour(dirs)``: ``model.sky.Sky``, ``io.usd_sky.LatLongSky``) is added behind the
+    RGB image with weight ``1 - alpha``, as ``model.decoder.render`` does; depth and alpha ignore it."""
     start = time.perf_counter()
-    if gaussians is None or gaussians.count == 0:
+    count = 0 if gaussians is None else gaussians.count
+    with_sky = sky is not None and mode is RenderMode.RGB
+    if count == 0 and not with_sky:
         return Frame(np.zeros((height, width, 3), np.uint8), 0.0, 0)
     t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)[None]  # noqa: E731
-    g = gaussians
     with torch.no_grad():
-        out = rasterize(g.means, g.quats, g.scales, g.opacities, g.colors, t(viewmat), t(K), width, height,
-                        check_finite=False)
-        img = colorize(out, mode)
-    return Frame(img, 1000.0 * (time.perf_counter() - start), g.count)
+        if count:
+            g = gaussians
+            out = rasterize(g.means, g.quats, g.scales, g.opacities, g.colors, t(viewmat), t(K), width, height,
+                            check_finite=False)
+            rgb, alpha, depth = out.rgb[0], out.alpha[0], out.expected_depth[0]
+        else:
+            alpha = depth = torch.zeros(height, width, device=device)
+            rgb = torch.zeros(height, width, 3, device=device)
+        if with_sky:
+            behind = sky.colour(ray_directions(t(K), t(viewmat), height, width)[0])
+            rgb = rgb + (1.0 - alpha)[..., None] * behind.to(rgb.dtype)
+        img = colorize(rgb, alpha, depth, mode)
+    return Frame(img, 1000.0 * (time.perf_counter() - start), count)
 
 
 __all__ = ["Frame", "RenderMode", "colorize", "panel_size", "quat_wxyz_to_matrix", "render_frame", "viewer_camera"]

@@ -60,6 +60,8 @@ class ViewerScene:
         segments: lifted ray segments as end points (p0, p1), world metres, [S, 2, 3], or None.
         queries: the sampled completion queries (anchors), world metres, [Q, 3], or None.
         title: shown at the top of the panel (e.g. the file name).
+        sky: the sky behind the rasterizer panel's RGB (a ``model.sky.Sky`` or an ``io.usd_sky.LatLongSky``:
+            anything with ``colour(dirs)``), or None (black).
     """
 
     parts: dict[Part, Gaussians]
@@ -68,6 +70,7 @@ class ViewerScene:
     segments: torch.Tensor | None = None
     queries: torch.Tensor | None = None
     title: str = ""
+    sky: object | None = None
 
     def __post_init__(self) -> None:
         if not self.parts:
@@ -94,6 +97,7 @@ class ViewState:
     cameras: bool = True
     segments: bool = True
     queries: bool = True
+    sky: bool = True  # the scene's sky behind the rasterizer panel (when it has one)
 
 
 @dataclass(frozen=True)

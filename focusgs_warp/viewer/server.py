@@ -155,6 +155,10 @@ class ViewerServer:
         with gui.add_folder("Rasterizer (focusgs_warp.ops.rasterize)"):
             self._mode = gui.add_dropdown("show", [m.value for m in RenderMode], initial_value=RenderMode.RGB.value)
             self._mode.on_update(lambda _e: self._request_render_all())
+            if scene.sky is not None:
+                box = gui.add_checkbox("sky behind the Gaussians", initial_value=True)
+                box.on_update(lambda _e, b=box: self._from_gui(self.set_state, sky=b.value))
+                self._extra_boxes["sky"] = box
             self._image = gui.add_image(np.zeros((9, 16, 3), np.uint8), label="this viewpoint", format="jpeg")
             self._timing = gui.add_markdown("waiting for the browser's camera ...")
 
@@ -223,7 +227,9 @@ class ViewerServer:
             gaussians = self._device_gaussians
         width, height = panel_size(aspect, self.render_size)
         viewmat, K = viewer_camera(wxyz, position, fov, width, height)
-        frame = render_frame(gaussians, viewmat, K, width, height, RenderMode(self._mode.value), device=self.device)
+        sky = self.scene.sky if self.state.sky else None
+        frame = render_frame(gaussians, viewmat, K, width, height, RenderMode(self._mode.value), device=self.device,
+                             sky=sky)
         self._image.image = frame.image
         self.frames += 1
         self.last_frame_ms = frame.milliseconds

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from focusgs_warp.io import usd
-from focusgs_warp.io.usd_sky import SKY, latlong_directions, sky_texture_path
+from focusgs_warp.io.usd_sky import SKY, LatLongSky, latlong_directions, read_sky, sky_texture_path
 from focusgs_warp.model.sky import Sky, sh_basis
 
 pytest.importorskip("pxr")
@@ -104,3 +104,23 @@ def test_bad_sky_arguments(tmp_path, make_gaussians):
     with pytest.raises(ValueError, match="width: expected an even texture width"):
         usd.export_gaussians(make_gaussians(3), tmp_path / "s.usdc", sky=_coordinate_sky(), sky_width=15)
     assert not (tmp_path / "s.usdc").exists()
+
+
+def test_read_sky_gives_back_the_exported_colours(tmp_path, make_gaussians):
+    """Export -> read_sky: the texture, looked up through the light's own transform, is the sky's colour."""
+    sky = _coordinate_sky()
+    path = usd.export_gaussians(make_gaussians(3), tmp_path / "s.usdc", sky=sky, sky_width=128)
+    read = read_sky(Usd.Stage.Open(path))
+    assert isinstance(read, LatLongSky) and tuple(read.texture.shape) == (64, 128, 3)
+    dirs = torch.randn(500, 3, generator=torch.Generator().manual_seed(1))
+    dirs = torch.cat([dirs / dirs.norm(dim=-1, keepdim=True), torch.eye(3), -torch.eye(3)])
+    torch.testing.assert_close(read.colour(dirs), sky.colour(dirs), atol=0.02, rtol=0)
+
+
+def test_read_sky_without_a_light_or_its_texture(tmp_path, make_gaussians):
+    path = usd.export_gaussians(make_gaussians(3), tmp_path / "none.usdc")
+    assert read_sky(Usd.Stage.Open(path)) is None
+    path = usd.export_gaussians(make_gaussians(3), tmp_path / "s.usdc", sky=_coordinate_sky(), sky_width=16)
+    (tmp_path / "s_sky.png").unlink()
+    with pytest.raises(ValueError, match=r"/World/Sky: its texture './s_sky.png' is missing"):
+        read_sky(Usd.Stage.Open(path))

@@ -94,3 +94,29 @@ def test_scene_from_a_reconstruction_has_parts_segments_and_queries():
     assert bool(torch.stack(hits).any(0).all()), "segment ends do not share a pixel ray"
     thin = scene_from_reconstruction(recon, sample, cfg, max_segments=50)
     assert len(thin.segments) == 50
+
+
+def test_usd_sky_and_a_reconstruction_sky_reach_the_scene(tmp_path):
+    """The exported sky comes back as the scene's sky (a LatLongSky with the same colours); a missing
+    texture is a warning and no sky; a model's sky reaches the scene on the CPU."""
+    import dataclasses
+
+    from focusgs_warp.io.usd_sky import LatLongSky
+    from focusgs_warp.model.sky import SkyConfig
+
+    cfg = dataclasses.replace(tiny_config("depth_init"), sky=SkyConfig())
+    sample = tiny_sample()
+    model = FocusGS(cfg).eval()
+    with torch.no_grad():
+        model.sky.mlp[-1].bias.copy_(torch.linspace(-1.0, 1.0, model.sky.mlp[-1].bias.numel()))
+        recon = model(sample)
+    scene = scene_from_reconstruction(recon, sample, cfg)
+    assert scene.sky is not None and scene.sky.coeffs.device.type == "cpu"
+    path = export_gaussians({"Base": recon.base}, tmp_path / "r.usdc", sky=recon.sky)
+    loaded = load_path(path).sky
+    dirs = torch.nn.functional.normalize(torch.randn(200, 3, generator=torch.Generator().manual_seed(0)), dim=-1)
+    assert isinstance(loaded, LatLongSky)
+    torch.testing.assert_close(loaded.colour(dirs), recon.sky.colour(dirs), atol=0.01, rtol=0)
+    (tmp_path / "r_sky.png").unlink()
+    with pytest.warns(UserWarning, match="the sky is left out: /World/Sky: its texture"):
+        assert load_path(path).sky is None

@@ -153,3 +153,32 @@ def test_scene_checks_shapes():
         ViewerScene(parts=scene.parts, segments=torch.zeros(4, 3))
     with pytest.raises(ValueError, match="queries"):
         ViewerScene(parts=scene.parts, queries=torch.zeros(4, 2))
+
+
+def test_render_frame_puts_the_sky_behind_the_gaussians(device):
+    """RGB: a pixel no Gaussian covers shows the sky along its own ray (ray from K and the camera's pose,
+    computed here by hand); the covered centre gets it with weight 1 - alpha; depth and alpha ignore it."""
+    from focusgs_warp.model.gaussians import Gaussians
+    from focusgs_warp.model.sky import Sky
+
+    coeffs = torch.zeros(4, 3)
+    coeffs[2, 0], coeffs[3, 1], coeffs[1, 2] = 4.0, 4.0, 4.0  # pre-sigmoid colour ~ (z, x, y) of the direction
+    sky = Sky(coeffs=coeffs, degree=1)
+    wxyz, position = frustum_pose(rig_cameras().viewmats[0].double().numpy())
+    viewmat, K = viewer_camera(wxyz, position, np.radians(60), 64, 48)
+    g = Gaussians(means=torch.tensor([[0.0, 5.0, 1.5]]), quats=torch.tensor([[1.0, 0, 0, 0]]),
+                  scales=torch.full((1, 3), 0.1), opacities=torch.tensor([0.95]), colors=torch.tensor([[1.0, 0, 0]]))
+    frames = {m: render_frame(g.to(device), viewmat, K, 64, 48, m, device=device, sky=sky) for m in RenderMode}
+    plain = {m: render_frame(g.to(device), viewmat, K, 64, 48, m, device=device) for m in RenderMode}
+    c2w = np.linalg.inv(viewmat)
+    u, v = np.meshgrid(np.arange(64) + 0.5, np.arange(48) + 0.5)
+    d = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T @ c2w[:3, :3].T
+    behind = sky.colour(torch.tensor(d / np.linalg.norm(d, axis=-1, keepdims=True), dtype=torch.float32)).numpy()
+    alpha = frames[RenderMode.ALPHA].image[..., :1] / 255.0
+    assert alpha.max() > 0.5 and (alpha == 0).mean() > 0.9  # covered centre, uncovered rest
+    want = np.clip(plain[RenderMode.RGB].image / 255.0 + (1.0 - alpha) * behind, 0, 1)
+    np.testing.assert_allclose(frames[RenderMode.RGB].image / 255.0, want, atol=2.5 / 255)
+    for m in (RenderMode.DEPTH, RenderMode.ALPHA):
+        assert np.array_equal(frames[m].image, plain[m].image)
+    empty = render_frame(None, viewmat, K, 64, 48, RenderMode.RGB, device=device, sky=sky)
+    assert empty.count == 0 and np.array_equal(empty.image[2, 2], frames[RenderMode.RGB].image[2, 2])
