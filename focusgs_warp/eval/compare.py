@@ -7,13 +7,12 @@ where completion acts. Depth is the expected depth, colour-mapped with a fixed n
 
 from __future__ import annotations
 
-import os
-import tempfile
+import io
 
 import numpy as np
 import torch
 
-from focusgs_warp.atomic import umask_mode
+from focusgs_warp.atomic import write_bytes_atomic
 from focusgs_warp.data.sample import Sample
 from focusgs_warp.model.decoder import render
 
@@ -56,18 +55,9 @@ def save_compare(recon, sample: Sample, path: str, *, views: list[int] | None = 
 
     from PIL import Image
 
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".png")
-    os.close(fd)
-    try:
-        Image.fromarray(compare_image(recon, sample, views=views)).save(tmp, format="PNG")
-        os.chmod(tmp, umask_mode(0o666))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
+    buf = io.BytesIO()
+    Image.fromarray(compare_image(recon, sample, views=views)).save(buf, format="PNG")
+    return write_bytes_atomic(path, buf.getvalue())
 
 
 __all__ = ["compare_image", "save_compare"]
