@@ -44,6 +44,31 @@ def test_toggles_show_and_hide_scene_nodes():
         server.stop()
 
 
+def test_the_sky_checkbox_is_there_only_with_a_sky_and_follows_the_state():
+    import dataclasses
+
+    import torch
+
+    from focusgs_warp.model.sky import Sky
+
+    plain = ViewerServer(synthetic_scene(), port=0)
+    try:
+        assert "sky" not in plain._extra_boxes
+    finally:
+        plain.stop()
+    scene = dataclasses.replace(synthetic_scene(), sky=Sky(coeffs=torch.zeros(1, 3), degree=0))
+    server = ViewerServer(scene, port=0)
+    try:
+        box = server._extra_boxes["sky"]
+        assert box.value and server.state.sky
+        server.set_state(sky=False)
+        assert not box.value
+        box.value = True  # as if clicked
+        assert server.state.sky
+    finally:
+        server.stop()
+
+
 def test_a_taken_port_is_one_clear_error():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
