@@ -4,7 +4,9 @@
     focusgs export --input scene.usdc --out scene.ply [--part Base] [--time-code 3]
 
 A USD input may hold several fields (e.g. Base and Completion): a USD output keeps them as separate
-prims, a PLY output holds their union (or the one chosen by ``--part``, a prim name or path).
+prims, a PLY output holds their union (or the one chosen by ``--part``, a prim name or path). A USD input's
+sky (the lat-long DomeLight ``focusgs demo`` writes, ``io.usd_sky``) goes on to a USD output with a fresh
+texture beside it; a PLY output cannot hold it, and the command says so.
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ import os
 
 from focusgs_warp.errors import UserError
 from focusgs_warp.io.ply import export_ply, import_ply
-from focusgs_warp.io.usd import export_gaussians, import_gaussians
+from focusgs_warp.io.usd import export_gaussians, import_gaussians, open_stage
+from focusgs_warp.io.usd_sky import read_sky
 from focusgs_warp.model.gaussians import Gaussians
 
 _USD = (".usd", ".usda", ".usdc")
@@ -54,21 +57,32 @@ def _read(args) -> dict:
     return {p.strip("/").replace("/", "_"): g for p, g in fields.items()}
 
 
+def _read_sky(args):
+    """The USD input's sky (``io.usd_sky.read_sky``), or None (a PLY input, or a stage without one)."""
+    if os.path.splitext(args.input)[1].lower() not in _USD:
+        return None
+    return read_sky(open_stage(args.input))
+
+
 def main(args: argparse.Namespace) -> int:
     try:
         parts = _read(args)
+        sky = _read_sky(args)
         ext = os.path.splitext(args.out)[1].lower()
         if ext == ".ply":
             if args.preview_points:
                 raise ValueError("--preview-points applies to USD outputs only")
             export_ply(Gaussians.cat(list(parts.values())), args.out)
+            if sky is not None:
+                print(f"note: the sky of {args.input} (a DomeLight) is not written: PLY holds Gaussians only")
         elif ext in _USD:
-            export_gaussians(parts, args.out, preview_points=args.preview_points)
+            export_gaussians(parts, args.out, preview_points=args.preview_points, sky=sky)
         else:
             raise ValueError(f"--out: expected a .ply or {'/'.join(_USD)} path, got {args.out!r}")
     except (ValueError, TypeError) as e:  # bad arguments or file contents: a user error (exit 2, one line)
         raise e if isinstance(e, UserError) else UserError(str(e)) from e
     total = sum(g.count for g in parts.values())
     listing = ", ".join(f"{k} ({g.count})" for k, g in parts.items())
-    print(f"wrote {args.out}: {total} Gaussians [{listing}]")
+    with_sky = " and the sky" if sky is not None and ext in _USD else ""
+    print(f"wrote {args.out}: {total} Gaussians [{listing}]{with_sky}")
     return 0

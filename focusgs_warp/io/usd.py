@@ -35,7 +35,7 @@ from focusgs_warp.io.usd_open import UsdReadError
 from focusgs_warp.io.usd_open import open_stage as open_checked
 from focusgs_warp.io.usd_open import pxr_message
 from focusgs_warp.io.usd_sky import DEFAULT_WIDTH as DEFAULT_SKY_WIDTH
-from focusgs_warp.io.usd_sky import write_sky
+from focusgs_warp.io.usd_sky import LatLongSky, write_sky
 from focusgs_warp.model.gaussians import Gaussians
 from focusgs_warp.model.sky import Sky
 
@@ -190,7 +190,8 @@ def export_gaussians(gaussians: Gaussians | Mapping[str, Gaussians], path, *, ca
         path: ``.usdc`` / ``.usd`` (crate, fast) or ``.usda`` (text, for debugging).
         cameras: optional input cameras, written as ``/World/Cameras/<name>``.
         preview_points: also write ``/World/Preview/<name>`` UsdGeom.Points for tools without splats.
-        sky: optional predicted sky (a ``model.sky.Sky``, e.g. ``Reconstruction.sky``), written as the DomeLight
+        sky: optional predicted sky (a ``model.sky.Sky``, e.g. ``Reconstruction.sky``, or a ``LatLongSky`` read
+            from another stage), written as the DomeLight
             ``/World/Sky`` with a ``sky_width`` x ``sky_width / 2`` lat-long PNG beside ``path``
             (``focusgs_warp.io.usd_sky``).
     Returns:
@@ -200,8 +201,9 @@ def export_gaussians(gaussians: Gaussians | Mapping[str, Gaussians], path, *, ca
     parts = _parts("gaussians", gaussians)
     if cameras is not None and not isinstance(cameras, Cameras):
         raise TypeError(f"cameras: expected a Cameras, got {type(cameras).__name__}")
-    if sky is not None and not isinstance(sky, Sky):
-        raise TypeError(f"sky: expected a focusgs_warp.model.sky.Sky or None, got {type(sky).__name__}")
+    if sky is not None and not isinstance(sky, (Sky, LatLongSky)):
+        raise TypeError(f"sky: expected a focusgs_warp.model.sky.Sky, an io.usd_sky.LatLongSky or None, "
+                        f"got {type(sky).__name__}")
     from pxr import Usd
 
     stage = _new_stage()

@@ -49,8 +49,9 @@ def latlong_directions(width: int) -> np.ndarray:
 
 
 def sky_texture(sky, width: int = DEFAULT_WIDTH) -> np.ndarray:
-    """``[width // 2, width, 3]`` uint8 RGB lat-long image of ``sky`` (a ``model.sky.Sky``)."""
-    dirs = torch.from_numpy(latlong_directions(width)).float().to(sky.coeffs.device)
+    """``[width // 2, width, 3]`` uint8 RGB lat-long image of ``sky`` (a ``model.sky.Sky`` or a
+    :class:`LatLongSky`: anything with ``colour(dirs)``)."""
+    dirs = torch.from_numpy(latlong_directions(width)).float()
     with torch.no_grad():
         rgb = sky.colour(dirs).cpu().numpy()
     return np.round(rgb * 255.0).astype(np.uint8)

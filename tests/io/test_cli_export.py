@@ -51,6 +51,22 @@ def test_usd_parts(tmp_path):
         "/World/Reconstruction/Base", "/World/Reconstruction/Completion"]
 
 
+def test_the_sky_goes_on_to_usd_and_is_named_when_ply_drops_it(tmp_path, capsys):
+    from focusgs_warp.io.usd_sky import read_sky
+    from focusgs_warp.model.sky import Sky
+
+    sky = Sky(coeffs=torch.randn(9, 3, generator=torch.Generator().manual_seed(2)), degree=2)
+    src = usd.export_gaussians({"Base": _gaussians(6, 1)}, tmp_path / "in.usdc", sky=sky)
+    assert _run("--input", src, "--out", str(tmp_path / "out.usda")) == 0
+    assert "6 Gaussians [Base (6)] and the sky" in capsys.readouterr().out
+    copied = read_sky(usd.open_stage(str(tmp_path / "out.usda")))
+    assert (tmp_path / "out_sky.png").is_file() and copied is not None
+    dirs = torch.nn.functional.normalize(torch.randn(300, 3, generator=torch.Generator().manual_seed(3)), dim=-1)
+    torch.testing.assert_close(copied.colour(dirs), sky.colour(dirs), atol=0.012, rtol=0)
+    assert _run("--input", src, "--out", str(tmp_path / "out.ply")) == 0
+    assert "is not written: PLY holds Gaussians only" in capsys.readouterr().out
+
+
 def test_errors(tmp_path, capsys):
     """Unknown formats, missing files and bad parts exit with status 2 and a message."""
     src = usd.export_gaussians(_gaussians(2, 3), tmp_path / "s.usdc")

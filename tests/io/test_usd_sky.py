@@ -99,7 +99,7 @@ def test_no_sky_writes_no_light(tmp_path, make_gaussians):
 
 
 def test_bad_sky_arguments(tmp_path, make_gaussians):
-    with pytest.raises(TypeError, match="sky: expected a focusgs_warp.model.sky.Sky"):
+    with pytest.raises(TypeError, match="sky: expected a focusgs_warp.model.sky.Sky, an io.usd_sky.LatLongSky"):
         usd.export_gaussians(make_gaussians(3), tmp_path / "s.usdc", sky=torch.zeros(4, 3))
     with pytest.raises(ValueError, match="width: expected an even texture width"):
         usd.export_gaussians(make_gaussians(3), tmp_path / "s.usdc", sky=_coordinate_sky(), sky_width=15)
