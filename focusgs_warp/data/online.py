@@ -45,11 +45,11 @@ from focusgs_warp.data import pseudo_depth_torch as pdt
 from focusgs_warp.data import rig as rigmod
 from focusgs_warp.data.build import FRAME_GAP_M, PATH_MARGIN_M, _placements, view_names
 from focusgs_warp.data.online_scenes import SPLIT_SEEDS, generate_scenes, seed_in_split, split_scene_seeds
-from focusgs_warp.data.render_gt import PreparedMesh, prepare_mesh, render_views
+from focusgs_warp.data.render_gt import prepare_mesh, render_views
 from focusgs_warp.data.sample import Sample, Views
 from focusgs_warp.data.scene_gen import TIME_CODES_PER_SECOND, read_ego_path
 from focusgs_warp.data.usd_mesh import _open, _stage_transform, load_usd_mesh
-from focusgs_warp.runtime import init, stream_scope, warp_device
+from focusgs_warp.runtime import init, stream_scope
 
 _RANDOM_BINS = 0x0B1A  # SeedSequence tag of the random placements (keeps them apart from build.py's)
 

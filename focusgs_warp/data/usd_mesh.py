@@ -12,7 +12,6 @@ ignored: the control cage is used. Implicit prims (Cube, Sphere, ...) are not me
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np
