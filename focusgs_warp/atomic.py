@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import tempfile
 
+from focusgs_warp.errors import writing
+
 
 def umask_mode(mode: int) -> int:
     """``mode`` under the process umask: ``mkstemp`` / ``mkdtemp`` create 0600 / 0700, a written result
@@ -16,12 +18,13 @@ def umask_mode(mode: int) -> int:
 
 def write_bytes_atomic(path: str, data: bytes) -> str:
     """Write ``data`` to ``path`` via a temp file in the same folder and ``os.replace`` (a reader never sees
-    a partial file); the folder is created if needed. Returns ``path``."""
+    a partial file, a failed write leaves no temp file and names ``path``); the folder is created if needed.
+    Returns ``path``."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.splitext(path)[1])
     try:
-        with os.fdopen(fd, "wb") as f:
+        with writing(path), os.fdopen(fd, "wb") as f:
             f.write(data)
         os.chmod(tmp, umask_mode(0o666))  # mkstemp creates 0600
         os.replace(tmp, path)
@@ -31,4 +34,15 @@ def write_bytes_atomic(path: str, data: bytes) -> str:
     return path
 
 
-__all__ = ["umask_mode", "write_bytes_atomic"]
+def write_png_atomic(path: str, rgb) -> str:
+    """Write a uint8 RGB image ``rgb`` [H, W, 3] (numpy) as a PNG with :func:`write_bytes_atomic`; returns ``path``."""
+    import cv2
+    import numpy as np
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise RuntimeError(f"{path}: PNG encoding failed")
+    return write_bytes_atomic(path, buf.tobytes())
+
+
+__all__ = ["umask_mode", "write_bytes_atomic", "write_png_atomic"]

@@ -8,9 +8,10 @@ import os
 import numpy as np
 import torch
 
+from focusgs_warp.atomic import write_png_atomic
 from focusgs_warp.cli_types import count
 from focusgs_warp.data.registry import at_root, open_dataset
-from focusgs_warp.errors import UserError, writing
+from focusgs_warp.errors import UserError
 from focusgs_warp.restore import default_device, model_from_checkpoint
 
 
@@ -25,7 +26,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def save_views(rgb, names, folder: str) -> list[str]:
     """Write [V, H, W, 3] images in [0, 1] as PNGs (atomically) and a GIF of them; returns the paths."""
-    import cv2
     from PIL import Image
 
     os.makedirs(folder, exist_ok=True)
@@ -33,10 +33,7 @@ def save_views(rgb, names, folder: str) -> list[str]:
     for img, name in zip(rgb, names):
         arr = (img.detach().clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
         path = os.path.join(folder, f"{name.replace('@', '_')}.png")
-        ok, buf = cv2.imencode(".png", arr[..., ::-1])
-        if not ok:
-            raise RuntimeError(f"{path}: PNG encoding failed")
-        _write_bytes_atomic(path, buf.tobytes())
+        write_png_atomic(path, arr)
         frames.append(Image.fromarray(arr))
         paths.append(path)
     if frames:
@@ -46,13 +43,6 @@ def save_views(rgb, names, folder: str) -> list[str]:
         os.replace(tmp, gif)
         paths.append(gif)
     return paths
-
-
-def _write_bytes_atomic(path: str, data: bytes) -> None:
-    tmp = path + ".tmp"
-    with writing(path), open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
 
 
 def main(args) -> int:

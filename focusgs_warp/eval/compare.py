@@ -7,12 +7,10 @@ where completion acts. Depth is the expected depth, colour-mapped with a fixed n
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 import torch
 
-from focusgs_warp.atomic import write_bytes_atomic
+from focusgs_warp.atomic import write_png_atomic
 from focusgs_warp.data.sample import Sample
 from focusgs_warp.model.decoder import render
 
@@ -52,12 +50,7 @@ def compare_image(recon, sample: Sample, *, views: list[int] | None = None) -> n
 
 def save_compare(recon, sample: Sample, path: str, *, views: list[int] | None = None) -> str:
     """Write :func:`compare_image` as a PNG (atomically) and return the path."""
-
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(compare_image(recon, sample, views=views)).save(buf, format="PNG")
-    return write_bytes_atomic(path, buf.getvalue())
+    return write_png_atomic(path, compare_image(recon, sample, views=views))
 
 
 __all__ = ["compare_image", "save_compare"]

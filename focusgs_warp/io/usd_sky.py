@@ -66,17 +66,11 @@ def sky_texture_path(usd_path) -> str:
 def write_sky(stage, sky, usd_path, *, width: int = DEFAULT_WIDTH) -> str:
     """Write the texture beside ``usd_path`` (atomically) and author ``/World/Sky`` on ``stage``; returns the
     texture's path. The stage itself is not saved here."""
-    import cv2
     from pxr import Sdf, UsdGeom, UsdLux
 
-    from focusgs_warp.atomic import write_bytes_atomic
+    from focusgs_warp.atomic import write_png_atomic
 
-    texture = sky_texture(sky, width)
-    png = sky_texture_path(usd_path)
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(texture[..., ::-1]))
-    if not ok:
-        raise RuntimeError(f"{png}: PNG encoding failed")
-    write_bytes_atomic(png, buf.tobytes())
+    png = write_png_atomic(sky_texture_path(usd_path), sky_texture(sky, width))
     light = UsdLux.DomeLight.Define(stage, SKY)
     light.CreateTextureFileAttr().Set(Sdf.AssetPath("./" + os.path.basename(png)))
     light.CreateTextureFormatAttr().Set(UsdLux.Tokens.latlong)
