@@ -180,6 +180,12 @@ def save_stage_atomic(stage, path) -> str:
 
 
 # --------------------------------------------------------------------------------------------- export
+def _check_sky(sky) -> None:
+    if sky is not None and not isinstance(sky, (Sky, LatLongSky)):
+        raise TypeError(f"sky: expected a focusgs_warp.model.sky.Sky, an io.usd_sky.LatLongSky or None, "
+                        f"got {type(sky).__name__}")
+
+
 def export_gaussians(gaussians: Gaussians | Mapping[str, Gaussians], path, *, cameras: Cameras | None = None,
                      preview_points: bool = False, sky=None, sky_width: int = DEFAULT_SKY_WIDTH) -> str:
     """Write Gaussians (one set, or named parts such as ``{"Base": g_base, "Completion": g_comp}``).
@@ -201,9 +207,7 @@ def export_gaussians(gaussians: Gaussians | Mapping[str, Gaussians], path, *, ca
     parts = _parts("gaussians", gaussians)
     if cameras is not None and not isinstance(cameras, Cameras):
         raise TypeError(f"cameras: expected a Cameras, got {type(cameras).__name__}")
-    if sky is not None and not isinstance(sky, (Sky, LatLongSky)):
-        raise TypeError(f"sky: expected a focusgs_warp.model.sky.Sky, an io.usd_sky.LatLongSky or None, "
-                        f"got {type(sky).__name__}")
+    _check_sky(sky)
     from pxr import Usd
 
     stage = _new_stage()
@@ -219,7 +223,8 @@ def export_gaussians(gaussians: Gaussians | Mapping[str, Gaussians], path, *, ca
 def export_gaussian_sequence(frames: Sequence[Gaussians | Mapping[str, Gaussians]], path, *,
                              cameras: Cameras | Sequence[Cameras] | None = None, preview_points: bool = False,
                              time_codes: Sequence[float] | None = None,
-                             time_codes_per_second: float = 1.0) -> str:
+                             time_codes_per_second: float = 1.0, sky=None,
+                             sky_width: int = DEFAULT_SKY_WIDTH) -> str:
     """Write several bins of one drive into one stage as time samples (one per frame).
 
     Every frame must have the same part names; the Gaussian count may vary per frame (USD holds
@@ -234,6 +239,9 @@ def export_gaussian_sequence(frames: Sequence[Gaussians | Mapping[str, Gaussians
         preview_points: also write time-sampled UsdGeom.Points previews.
         time_codes: F increasing time codes (default 0, 1, ..., F - 1).
         time_codes_per_second: the stage's timeCodesPerSecond (e.g. the bin rate in Hz).
+        sky: optional sky for the whole drive, as in :func:`export_gaussians` (one static DomeLight, not time
+            sampled: the model predicts a sky per bin, so pass the one to show, e.g. the first frame's).
+        sky_width: width of its lat-long PNG.
     """
     path = _usd_path("path", path)
     if isinstance(frames, (Gaussians, Mapping)) or not isinstance(frames, Sequence) or not frames:
@@ -246,6 +254,7 @@ def export_gaussian_sequence(frames: Sequence[Gaussians | Mapping[str, Gaussians
     if len(codes) != len(frames) or any(b <= a for a, b in zip(codes, codes[1:])):
         raise ValueError(f"time_codes: expected {len(frames)} strictly increasing values, got {codes}")
     cams = sequence_cameras(cameras, len(frames))
+    _check_sky(sky)
     stage = _new_stage(time_codes_per_second=check_finite_float(
         "time_codes_per_second", time_codes_per_second, minimum=0.0, strict=True))
     stage.SetStartTimeCode(codes[0])
@@ -256,6 +265,8 @@ def export_gaussian_sequence(frames: Sequence[Gaussians | Mapping[str, Gaussians
         names = prim_names(cams[0].names, cams[0].count, "Camera")
         for t, c in zip(codes, cams):
             write_cameras(stage, c, names, t)
+    if sky is not None:
+        write_sky(stage, sky, path, width=sky_width)
     return save_stage_atomic(stage, path)
 
 

@@ -124,3 +124,23 @@ def test_read_sky_without_a_light_or_its_texture(tmp_path, make_gaussians):
     (tmp_path / "s_sky.png").unlink()
     with pytest.raises(ValueError, match=r"/World/Sky: its texture './s_sky.png' is missing"):
         read_sky(Usd.Stage.Open(path))
+
+
+def test_sequence_carries_one_static_sky(tmp_path, make_gaussians):
+    """A drive's stage gets the sky once (no time samples on the light); its frames still read back per time code."""
+    sky = _coordinate_sky()
+    frames = [make_gaussians(3, 1), make_gaussians(5, 2)]
+    path = usd.export_gaussian_sequence(frames, tmp_path / "drive.usdc", sky=sky, sky_width=64)
+    stage = Usd.Stage.Open(path)
+    light = stage.GetPrimAtPath(SKY)
+    assert light and all(a.GetNumTimeSamples() == 0 for a in light.GetAttributes())
+    assert (tmp_path / "drive_sky.png").is_file()
+    dirs = torch.cat([torch.eye(3), -torch.eye(3)])
+    torch.testing.assert_close(read_sky(stage).colour(dirs), sky.colour(dirs), atol=0.03, rtol=0)
+    assert [len(usd.import_gaussians(path, time_code=t)["/World/Reconstruction/Gaussians"].means) for t in (0, 1)] == [3, 5]
+
+
+def test_sequence_bad_sky_writes_nothing(tmp_path, make_gaussians):
+    with pytest.raises(TypeError, match="sky: expected a focusgs_warp.model.sky.Sky"):
+        usd.export_gaussian_sequence([make_gaussians(3)], tmp_path / "d.usdc", sky="blue")
+    assert not any(tmp_path.iterdir())
