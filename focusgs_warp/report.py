@@ -6,14 +6,12 @@ from __future__ import annotations
 import json
 import os
 import platform
-import tempfile
 from collections.abc import Sequence
 
 import numpy
 import torch
 
-from focusgs_warp.atomic import umask_mode
-from focusgs_warp.errors import writing
+from focusgs_warp.atomic import write_bytes_atomic
 
 
 def device_name(device: torch.device | str) -> str:
@@ -40,32 +38,14 @@ def print_table(rows: Sequence[dict], columns: Sequence[str]) -> str:
 
 
 def write_json(path: str, payload: dict | list, *, indent: int = 2) -> None:
-    """Write ``payload`` as JSON atomically (temp file in the same folder, then rename)."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".json")
-    try:
-        with writing(path), os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=indent)
-        os.chmod(tmp, umask_mode(0o666))  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    """Write ``payload`` as JSON atomically (``atomic.write_bytes_atomic``: temp file in the same folder, then
+    rename; a payload that cannot be serialised raises before anything is written)."""
+    write_bytes_atomic(path, json.dumps(payload, indent=indent).encode("utf-8"))
 
 
 def write_text(path: str, text: str) -> None:
-    """Write ``text`` atomically with the user's umask (temp file in the same folder, then rename)."""
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".txt")
-    try:
-        with writing(path), os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, umask_mode(0o666))
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    """Write ``text`` (UTF-8) atomically with the user's umask (``atomic.write_bytes_atomic``)."""
+    write_bytes_atomic(path, text.encode("utf-8"))
 
 
 def environment() -> dict:

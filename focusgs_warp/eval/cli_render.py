@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import io
 import os
 
 import numpy as np
 import torch
 
-from focusgs_warp.atomic import write_png_atomic
+from focusgs_warp.atomic import write_bytes_atomic, write_png_atomic
 from focusgs_warp.cli_types import count
 from focusgs_warp.data.registry import at_root, open_dataset
 from focusgs_warp.errors import UserError
@@ -37,11 +38,9 @@ def save_views(rgb, names, folder: str) -> list[str]:
         frames.append(Image.fromarray(arr))
         paths.append(path)
     if frames:
-        gif = os.path.join(folder, "views.gif")
-        tmp = gif + ".tmp"
-        frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=300, loop=0)
-        os.replace(tmp, gif)
-        paths.append(gif)
+        buf = io.BytesIO()
+        frames[0].save(buf, format="GIF", save_all=True, append_images=frames[1:], duration=300, loop=0)
+        paths.append(write_bytes_atomic(os.path.join(folder, "views.gif"), buf.getvalue()))
     return paths
 
 

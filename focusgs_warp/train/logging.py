@@ -19,6 +19,8 @@ from collections.abc import Mapping
 
 import torch
 
+from focusgs_warp.atomic import write_bytes_atomic
+
 log = logging.getLogger("focusgs_warp.train")
 
 
@@ -82,10 +84,7 @@ def trim_metrics(path: str, step: int) -> int:
             keep.append(line)
     if len(keep) == len(lines):
         return 0
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.writelines(keep)
-    os.replace(tmp, path)
+    write_bytes_atomic(path, "".join(keep).encode("utf-8"))
     return len(lines) - len(keep)
 
 
