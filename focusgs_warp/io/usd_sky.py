@@ -97,12 +97,14 @@ class LatLongSky:
         self.texture = texture.float()
         self.dome_to_world = dome_to_world.float()
 
+    def to(self, device) -> "LatLongSky":
+        """The same sky with its texture on ``device`` (the viewer moves it once, as it moves the Gaussians)."""
+        return LatLongSky(self.texture.to(device), self.dome_to_world.to(device))
+
     def colour(self, dirs: torch.Tensor) -> torch.Tensor:
         """``[..., 3]`` colour of unit world directions ``dirs`` [..., 3] (the inverse of :func:`latlong_directions`)."""
-        if self.texture.device != dirs.device:  # moved once, not copied per frame (the viewer asks every frame)
-            self.texture, self.dome_to_world = self.texture.to(dirs.device), self.dome_to_world.to(dirs.device)
-        tex = self.texture
-        local = dirs.float() @ self.dome_to_world  # world -> dome: R^T d, as a row vector d R
+        tex = self.texture.to(dirs.device)  # no copy when already there (see :meth:`to`)
+        local = dirs.float() @ self.dome_to_world.to(dirs.device)  # world -> dome: R^T d, as a row vector d R
         h, w = tex.shape[:2]
         lat = torch.asin(local[..., 1].clamp(-1.0, 1.0))
         lon = torch.atan2(local[..., 0], local[..., 2])

@@ -96,6 +96,9 @@ class Sky:
     def detach(self) -> "Sky":
         return Sky(self.coeffs.detach(), self.degree)
 
+    def to(self, device) -> "Sky":
+        return Sky(self.coeffs.to(device), self.degree)
+
 
 class SkyHead(nn.Module):
     """Backbone features of the input views -> :class:`Sky` (module docstring)."""

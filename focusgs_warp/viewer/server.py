@@ -63,6 +63,7 @@ class ViewerServer:
         self.frames = 0
         self.last_frame_ms: float | None = None
         self._device_gaussians = None
+        self._device_sky = None if scene.sky is None else scene.sky.to(self.device)  # moved once, not per frame
         try:
             self._setup_view()
             self._build_gui()
@@ -227,7 +228,7 @@ class ViewerServer:
             gaussians = self._device_gaussians
         width, height = panel_size(aspect, self.render_size)
         viewmat, K = viewer_camera(wxyz, position, fov, width, height)
-        sky = self.scene.sky if self.state.sky else None
+        sky = self._device_sky if self.state.sky else None
         frame = render_frame(gaussians, viewmat, K, width, height, RenderMode(self._mode.value), device=self.device,
                              sky=sky)
         self._image.image = frame.image

@@ -144,3 +144,15 @@ def test_sequence_bad_sky_writes_nothing(tmp_path, make_gaussians):
     with pytest.raises(TypeError, match="sky: expected a focusgs_warp.model.sky.Sky"):
         usd.export_gaussian_sequence([make_gaussians(3)], tmp_path / "d.usdc", sky="blue")
     assert not any(tmp_path.iterdir())
+
+
+def test_to_gives_the_same_sky_on_the_device(tmp_path, make_gaussians):
+    """``to(device)`` (what the viewer calls once) returns a new sky with the same colours, for both sky types."""
+    sky = _coordinate_sky()
+    path = usd.export_gaussians(make_gaussians(3), tmp_path / "s.usdc", sky=sky, sky_width=32)
+    read = read_sky(Usd.Stage.Open(path))
+    dirs = torch.cat([torch.eye(3), -torch.eye(3)])
+    for s in (sky, read):
+        moved = s.to("cpu")
+        assert type(moved) is type(s) and moved is not s
+        torch.testing.assert_close(moved.colour(dirs), s.colour(dirs))

@@ -44,8 +44,10 @@ def test_toggles_show_and_hide_scene_nodes():
         server.stop()
 
 
-def test_the_sky_checkbox_is_there_only_with_a_sky_and_follows_the_state():
+def test_the_sky_checkbox_is_there_only_with_a_sky_and_follows_the_state(monkeypatch):
     import dataclasses
+
+    from focusgs_warp.viewer import server as server_module
 
     import torch
 
@@ -56,9 +58,18 @@ def test_the_sky_checkbox_is_there_only_with_a_sky_and_follows_the_state():
         assert "sky" not in plain._extra_boxes
     finally:
         plain.stop()
-    scene = dataclasses.replace(synthetic_scene(), sky=Sky(coeffs=torch.zeros(1, 3), degree=0))
+    scene = dataclasses.replace(synthetic_scene(), sky=Sky(coeffs=torch.tensor([[1.0, -1.0, 0.5]]), degree=0))
     server = ViewerServer(scene, port=0)
     try:
+        # the panel renders a copy moved to the server's device once, with the scene's colours
+        moved = server._device_sky
+        assert moved is not scene.sky and moved.coeffs.device == server.device
+        torch.testing.assert_close(moved.colour(torch.eye(3)), scene.sky.colour(torch.eye(3)))
+        skies = []
+        real_render = server_module.render_frame
+        monkeypatch.setattr(server_module, "render_frame", lambda *a, **k: skies.append(k["sky"]) or real_render(*a, **k))
+        server._render_once((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.0, 1.5)
+        assert len(skies) == 1 and skies[0] is moved
         box = server._extra_boxes["sky"]
         assert box.value and server.state.sky
         server.set_state(sky=False)
