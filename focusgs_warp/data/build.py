@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from focusgs_warp.atomic import umask_mode
+from focusgs_warp.atomic import umask_mode, write_bytes_atomic
 from focusgs_warp.checks import check_positive_int
 from focusgs_warp.data import pseudo_depth as pdepth
 from focusgs_warp.data import rig as rigmod
@@ -147,15 +147,7 @@ def _write_sample(folder: str, rendered: dict, place: _Placement) -> None:
 
 
 def _write_json_atomic(path: str, data: dict) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=os.path.dirname(path))
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1)
-        os.chmod(tmp, umask_mode(0o666))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    write_bytes_atomic(path, json.dumps(data, indent=1).encode("utf-8"))
 
 
 _COMPATIBLE = ("format", "builder", "scene_generator", "resolution", "spp", "seed")
