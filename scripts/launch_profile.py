@@ -283,8 +283,8 @@ def main(argv=None) -> int:
                     ops = ", ".join(f"{k} {v}" for k, v in sorted(c["sync_ops"].items()))
                     print(f"| {part}: {stage} | {c['ops']} | {c['warp']} | {c['syncs']} | {ops} |")
             if card is not None:
-                print(f"\nroofline on {args.card} (lower bound, eager, one kernel per torch operator; Warp kernels "
-                      "not counted)")
+                print(f"\nroofline on {args.card} (lower bound, eager, one kernel per torch operator; a Warp "
+                      "launch: its arrays' bytes only)")
                 print("| part | GFLOP | G exp | GB moved (torch / Warp) | bound ms | of which compute / exp / memory / "
                       "Warp ms | top operators (ms) |\n|---|---|---|---|---|---|---|")
                 for part in parts:

@@ -16,10 +16,44 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn as nn
 import torchvision
-from torchvision.ops import FeaturePyramidNetwork, FrozenBatchNorm2d
+from torchvision.ops import FeaturePyramidNetwork
+from torchvision.ops import FrozenBatchNorm2d as _TorchvisionFrozenBN
 
 from focusgs_warp.checks import check_positive_int, check_tensor
 from focusgs_warp.config import check_fields
+
+class FrozenBatchNorm2d(_TorchvisionFrozenBN):
+    """torchvision's frozen BatchNorm (same buffers and state dict) as one ``addcmul`` in the input's dtype.
+
+    torchvision's forward rebuilds ``scale`` and ``shift`` from the four buffers at every call (seven operators)
+    and multiplies in float32, so under bf16 autocast every frozen BN of a ResNet promoted its conv's bf16 output
+    to float32 (the ReLU and the residual add then ran in float32, and the next conv cast back). Here ``scale``
+    and ``shift`` are computed once in float32 (or the buffers' float64), cast to the input's dtype, and kept until a buffer changes
+    (in place, as ``load_state_dict`` does, or replaced, as ``.to()`` does; the key is each buffer's storage and
+    version counter), so a call is one operator that keeps the activation's dtype. In float32 the result is
+    torchvision's up to rounding (one fused multiply-add instead of a multiply and an add).
+    """
+
+    def __init__(self, num_features: int, eps: float = 1e-5) -> None:
+        super().__init__(num_features, eps)
+        self._affine_cache: tuple | None = None
+
+    def _affine(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        buffers = (self.weight, self.bias, self.running_mean, self.running_var)
+        key = (tuple((b.data_ptr(), b._version) for b in buffers), self.weight.device, dtype,
+               torch.is_inference_mode_enabled())
+        if self._affine_cache is None or self._affine_cache[0] != key:
+            with torch.no_grad(), torch.autocast(device_type=self.weight.device.type, enabled=False):
+                wide = torch.promote_types(self.weight.dtype, torch.float32)  # float32, or float64 buffers
+                scale = self.weight.to(wide) * (self.running_var.to(wide) + self.eps).rsqrt()
+                shift = self.bias.to(wide) - self.running_mean.to(wide) * scale
+            self._affine_cache = (key, scale.to(dtype).reshape(1, -1, 1, 1), shift.to(dtype).reshape(1, -1, 1, 1))
+        return self._affine_cache[1], self._affine_cache[2]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        scale, shift = self._affine(x.dtype)
+        return torch.addcmul(shift, x, scale)
+
 
 class TinyTrunk(nn.Module):
     """A ResNet-shaped 4-stage CNN (16/32/64/128 channels, strides 4-32, ~0.3 M parameters) for the
