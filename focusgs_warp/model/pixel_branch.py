@@ -329,7 +329,9 @@ class PixelBranch(nn.Module):
         origins, dirs = pixel_rays(Ks, viewmats, height, width)
         if camera_ids is None:
             camera_ids = torch.arange(v, device=features.device)
-        x = x + self.camera_embed(camera_ids.long())[:, :, None, None]
+        # every term in x's dtype: an fp32 embedding table added to the bf16 features under autocast would promote
+        # the full-resolution embedding to fp32 (twice the bytes, and a cast back at the U-Net's stem)
+        x = x + self.camera_embed(camera_ids.long()).to(x.dtype)[:, :, None, None]
         x = x + self.ray_embed(plucker_rays(origins, dirs).to(self.ray_embed.weight.dtype)).permute(0, 3, 1, 2).to(x.dtype)
         if self.rgb_conv is not None:
             x = x + self.rgb_conv(images.permute(0, 3, 1, 2).to(self.rgb_conv.weight.dtype)).to(x.dtype)

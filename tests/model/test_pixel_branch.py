@@ -252,6 +252,22 @@ def test_autocast_keeps_gaussians_full_precision():
     torch.testing.assert_close(base(out), base(ref), atol=1e-5, rtol=1e-6)
 
 
+def test_autocast_keeps_the_embedding_in_bf16():
+    """Under bf16 autocast the full-resolution embedding (features, camera and ray embeddings, RGB skip, depth) is
+    bf16 like the features, not promoted to fp32 by a table or a ray term; in fp32 it is fp32."""
+    cfg = _tiny(rgb_skip=True)
+    model = PixelBranch(cfg)
+    inputs = _inputs(cfg)
+    images = torch.rand(V, H, W, 3)
+    args = (inputs["features"], inputs["Ks"], inputs["viewmats"], H, W, inputs["pseudo_depth"], inputs["pseudo_conf"],
+            None, images)
+    with torch.no_grad():
+        assert model._embed(*args)[0].dtype == torch.float32
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            x = model._embed(*args)[0]
+    assert x.dtype == torch.bfloat16 and x.shape == (V, cfg.channels + 2, H, W)
+
+
 def test_per_view_attention_is_joint_attention_on_each_view_alone():
     """scope="view" equals the joint block run on each view by itself (same weights); views do not interact,
     while under "joint" a change in view 1 reaches view 0."""
