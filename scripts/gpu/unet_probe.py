@@ -9,7 +9,11 @@ synchronised wall time after ``--warmup`` runs. Variants, side by side in one pr
   still makes its input contiguous, so this shows what the conversions cost);
 - ``eager_joint``: as ``eager`` with every level attending over all six views (the scope sweep; same weights);
 - ``compile``: ``torch.compile`` of the U-Net (default mode, whose layout optimisation picks channels-last for
-  the convolutions itself; the first call's time, compilation included, is reported separately).
+  the convolutions itself; the first call's time, compilation included, is reported separately);
+- ``bf16_norms`` (also ``channels_last_bf16_norms``): GroupNorm and LayerNorm run on the bf16 activations
+  (statistics still accumulated in float32 by the kernels) instead of CUDA autocast's float32 policy for them,
+  whose float32 outputs make the SiLU after them and the next convolution's cast move ~2.5x the bytes
+  (docs/results/gpu_h200.md, the roofline; CPU autocast already runs them in bf16).
 
 Also the top CUDA kernels of one eager forward (torch.profiler), so the table says where the time goes.
 
@@ -34,10 +38,33 @@ from focusgs_warp.model.pixel_branch import MultiViewUNet  # noqa: E402
 from focusgs_warp.report import write_json  # noqa: E402
 
 
+def _norm_in_input_dtype(module: torch.nn.Module):
+    """``module.forward`` for a GroupNorm / LayerNorm that normalises in its input's dtype under autocast."""
+    import torch.nn.functional as F
+
+    def forward(x):
+        with torch.autocast(x.device.type, enabled=False):
+            w = None if module.weight is None else module.weight.to(x.dtype)
+            b = None if module.bias is None else module.bias.to(x.dtype)
+            if isinstance(module, torch.nn.GroupNorm):
+                return F.group_norm(x, module.num_groups, w, b, module.eps)
+            return F.layer_norm(x, module.normalized_shape, w, b, module.eps)
+
+    return forward
+
+
+def bf16_norms(net: torch.nn.Module) -> torch.nn.Module:
+    """``net`` with every GroupNorm and LayerNorm normalising in its input's dtype (see the module docstring)."""
+    for m in net.modules():
+        if isinstance(m, (torch.nn.GroupNorm, torch.nn.LayerNorm)):
+            m.forward = _norm_in_input_dtype(m)
+    return net
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--row", default="pixel_baseline")
-    p.add_argument("--variants", default="eager,channels_last,eager_joint,compile")
+    p.add_argument("--variants", default="eager,channels_last,bf16_norms,eager_joint,compile")
     p.add_argument("--device", default="cuda", help="cpu: a smoke run of the script (use a small --size)")
     p.add_argument("--size", default="224x400")
     p.add_argument("--warmup", type=int, default=3)
@@ -84,6 +111,8 @@ def main() -> None:
         net = MultiViewUNet(c_in, replace(cfg, attn_scopes=None) if "joint" in variant else cfg).to(dev)
         net.load_state_dict(base.state_dict())
         net = net.to(memory_format=layout)
+        if "bf16_norms" in variant:
+            net = bf16_norms(net)
         x = x0.contiguous(memory_format=layout)
         fn = torch.compile(net) if variant.startswith("compile") else net
         row = {"variant": variant}
