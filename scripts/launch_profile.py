@@ -50,7 +50,6 @@ from focusgs_warp.report import write_json  # noqa: E402
 from focusgs_warp.train.losses import FocusGSLoss, LossConfig  # noqa: E402
 from focusgs_warp.train.objective import Objective  # noqa: E402
 
-# operators whose result the host has to wait for (data-dependent shapes or a scalar read)
 # peak rates of the cards: NVIDIA's datasheets (dense tensor-core FLOP/s, HBM bytes/s); special functions (exp2 on the
 # SFUs, ~3.9e12/s on an H100 SXM: the FlashAttention-3 paper, ../shared/reference/speed_anchors.md), same on H200
 CARDS = {
@@ -109,6 +108,7 @@ def op_cost(func, args, kwargs, out, *, tf32: bool, card: dict) -> dict:
     return dict(name=name, flops=flops, exps=exps, bytes=float(moved), seconds=times[bound], bound=bound)
 
 
+# operators whose result the host has to wait for (data-dependent shapes or a scalar read)
 SYNC_OPS = {"_local_scalar_dense", "nonzero", "masked_select", "unique_dim", "_unique2", "unique_consecutive",
             "repeat_interleave", "bincount", "index.Tensor_hacked_twin"}
 

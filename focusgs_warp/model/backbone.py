@@ -22,16 +22,18 @@ from torchvision.ops import FrozenBatchNorm2d as _TorchvisionFrozenBN
 from focusgs_warp.checks import check_positive_int, check_tensor
 from focusgs_warp.config import check_fields
 
+
 class FrozenBatchNorm2d(_TorchvisionFrozenBN):
     """torchvision's frozen BatchNorm (same buffers and state dict) as one ``addcmul`` in the input's dtype.
 
     torchvision's forward rebuilds ``scale`` and ``shift`` from the four buffers at every call (seven operators)
     and multiplies in float32, so under bf16 autocast every frozen BN of a ResNet promoted its conv's bf16 output
     to float32 (the ReLU and the residual add then ran in float32, and the next conv cast back). Here ``scale``
-    and ``shift`` are computed once in float32 (or the buffers' float64), cast to the input's dtype, and kept until a buffer changes
-    (in place, as ``load_state_dict`` does, or replaced, as ``.to()`` does; the key is each buffer's storage and
-    version counter), so a call is one operator that keeps the activation's dtype. In float32 the result is
-    torchvision's up to rounding (one fused multiply-add instead of a multiply and an add).
+    and ``shift`` are computed once in float32 (float64 for float64 buffers), cast to the input's dtype, and
+    kept until a buffer changes (in place, as ``load_state_dict`` does, or replaced, as ``.to()`` does; the key
+    is each buffer's storage and version counter), so a call is one operator that keeps the activation's dtype.
+    In float32 the result is torchvision's up to rounding (one fused multiply-add instead of a multiply and an
+    add).
     """
 
     def __init__(self, num_features: int, eps: float = 1e-5) -> None:

@@ -1,4 +1,4 @@
-"""scripts/launch_profile.py's operator-level roofline: FLOPs, exponentials and bytes of dispatched operators, by hand."""
+"""scripts/launch_profile.py's operator-level roofline: FLOPs, exponentials and bytes of operators, counted by hand."""
 
 import pytest
 import torch
