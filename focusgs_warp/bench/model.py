@@ -30,13 +30,14 @@ import torch
 
 from focusgs_warp import cli_types, paper
 from focusgs_warp.bench.raster import surround_viewmats
+from focusgs_warp.bench.roofline import CARDS, Counter, card_for_device, counting, summary
 from focusgs_warp.bench.timing import StageTimer, synchronize, time_median_ms
 from focusgs_warp.config import apply_overrides, from_dict, to_dict
 from focusgs_warp.data.sample import Sample, Views
 from focusgs_warp.model.decoder import render
 from focusgs_warp.model.focusgs import FocusGS, FocusGSConfig
 from focusgs_warp.configs import SCALES
-from focusgs_warp.precision import autocast, check_precision, configure
+from focusgs_warp.precision import Precision, autocast, check_precision, configure
 from focusgs_warp.presets import preset, scale_resolution, scaled_queries
 from focusgs_warp.report import device_name, environment, print_table, write_json
 from focusgs_warp.train.losses import FocusGSLoss, LossConfig
@@ -61,6 +62,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=cli_types.count(1), default=2, help="samples per training step (--train-step)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         help="model config override KEY=VALUE below model (repeatable)")
+    parser.add_argument("--floor", default=None, choices=["auto", *sorted(CARDS)],
+                        help="also count each stage's operator-level floor on this card (focusgs_warp.bench.roofline; "
+                             "auto: the CUDA device's own) from one extra untimed run, beside the measured medians")
     parser.add_argument("--tag", default="", help="label written into every row (e.g. the override set)")
     parser.add_argument("--out", default="bench_results/model.json", help="JSON output path")
 
@@ -130,6 +134,14 @@ def bench_inference(model, sample, precision: str, device, warmup: int, repeats:
                 extra=counts["completion"] + counts["volume"])
 
 
+def floor_stages(model, sample, precision: str, card: str) -> dict:
+    """Each stage's operator-level floor on ``card`` [ms] (focusgs_warp.bench.roofline), from one untimed run."""
+    counter = Counter(CARDS[card], tf32=check_precision(precision) is Precision.BF16)
+    with counting(counter), counter:
+        _infer_once(model, sample, precision, counter.at)
+    return {stage: entry["roofline"]["ms"] for stage, entry in summary(counter).items() if stage in STAGES}
+
+
 def bench_train_step(model, samples, precision: str, device, warmup: int, repeats: int) -> dict:
     model.train()
     objective = Objective(FocusGSLoss(LossConfig(lambda_lpips=0.0, lambda_comp_lpips=0.0)).to(device))
@@ -172,6 +184,10 @@ def bench_row(row: str, precision: str, args, *, scale, height, width, device, r
     out = dict(row=row, precision=precision, tag=args.tag)
     out.update(bench_inference(model, sample, precision, device, args.warmup, repeats))
     out["peak_memory_mb"] = _peak_memory_mb(device)
+    if args.floor:
+        out["floor_card"] = card_for_device(device) if args.floor == "auto" else args.floor
+        for name, ms in floor_stages(model, sample, precision, out["floor_card"]).items():
+            out[f"{name}_floor_ms"] = ms
     if args.train_step:
         samples = [synthetic_sample(height, width, device=device, seed=s) for s in range(args.batch)]
         out.update(bench_train_step(model, samples, precision, device, args.warmup + 1, repeats))
@@ -193,6 +209,11 @@ def _parse(args):
     precisions = [check_precision(p.strip(), name="--precision").value
                   for p in (args.precision or ("fp32,bf16" if on_gpu else "fp32")).split(",") if p.strip()]
     repeats = args.repeats or (10 if on_gpu else 2)
+    if args.floor == "auto":
+        try:
+            card_for_device(device)
+        except ValueError as e:  # before any row runs
+            raise SystemExit(str(e)) from None
     return device, scale, height, width, precisions, repeats
 
 
@@ -213,6 +234,10 @@ def main(args) -> int:
     if args.train_step:
         cols += ["train_step_ms", "train_it_per_s", "train_peak_memory_mb"]
     print_table(rows, cols)
+    if args.floor:
+        print(f"\noperator-level floors [ms] on {rows[0]['floor_card']} (one kernel per operator at the card's peak "
+              "rates; focusgs_warp/bench/roofline.py), beside the medians above:")
+        print_table(rows, ["row", "precision", *[f"{s}_floor_ms" for s in STAGES]])
     write_json(args.out, {"benchmark": "model", "device": device_name(device), "scale": scale,
                           "resolution": [height, width], "overrides": args.overrides, "train_batch": args.batch,
                           "environment": environment(), "rows": rows})
