@@ -154,3 +154,24 @@ def test_bad_input(device):
     if torch.cuda.is_available():
         with pytest.raises(ValueError, match="generator"):
             sample_queries(seg, 10, generator=torch.Generator(device="cuda"))
+
+
+@pytest.mark.parametrize("weighting", ["length", "pixel"])
+def test_one_host_read_per_call(weighting):
+    """Each weighting reads one device value back (the total length, or the finiteness of the lengths when the
+    total is the segment count known on the host): one sync on CUDA."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Reads(TorchDispatchMode):
+        n = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func._overloadpacket.__name__ in ("_local_scalar_dense", "nonzero"):
+                Reads.n += 1
+            return func(*args, **(kwargs or {}))
+
+    seg, _ = lifted("cpu")
+    sample_queries(seg, 64, generator=torch.Generator().manual_seed(0), weighting=weighting)  # Warp compiles
+    with Reads():
+        sample_queries(seg, 64, generator=torch.Generator().manual_seed(0), weighting=weighting)
+    assert Reads.n == 1
