@@ -174,7 +174,8 @@ def bench_train_step(model, samples, precision: str, device, warmup: int, repeat
     return dict(out, train_step_ms=step, train_it_per_s=1e3 / step)
 
 
-def bench_row(row: str, precision: str, args, *, scale, height, width, device, repeats, weights_dir) -> dict:
+def bench_row(row: str, precision: str, args, *, scale, height, width, device, repeats, weights_dir,
+              floor: str | None = None) -> dict:
     torch.manual_seed(0)
     cfg = model_config(row, scale, height, width, args.overrides, weights_dir)
     model = FocusGS(cfg).to(device).eval()
@@ -184,9 +185,9 @@ def bench_row(row: str, precision: str, args, *, scale, height, width, device, r
     out = dict(row=row, precision=precision, tag=args.tag)
     out.update(bench_inference(model, sample, precision, device, args.warmup, repeats))
     out["peak_memory_mb"] = _peak_memory_mb(device)
-    if args.floor:
-        out["floor_card"] = card_for_device(device) if args.floor == "auto" else args.floor
-        for name, ms in floor_stages(model, sample, precision, out["floor_card"]).items():
+    if floor:
+        out["floor_card"] = floor
+        for name, ms in floor_stages(model, sample, precision, floor).items():
             out[f"{name}_floor_ms"] = ms
     if args.train_step:
         samples = [synthetic_sample(height, width, device=device, seed=s) for s in range(args.batch)]
@@ -209,23 +210,24 @@ def _parse(args):
     precisions = [check_precision(p.strip(), name="--precision").value
                   for p in (args.precision or ("fp32,bf16" if on_gpu else "fp32")).split(",") if p.strip()]
     repeats = args.repeats or (10 if on_gpu else 2)
-    if args.floor == "auto":
+    floor = args.floor
+    if floor == "auto":
         try:
-            card_for_device(device)
-        except ValueError as e:  # before any row runs
+            floor = card_for_device(device)  # before any row runs
+        except ValueError as e:
             raise SystemExit(str(e)) from None
-    return device, scale, height, width, precisions, repeats
+    return device, scale, height, width, precisions, repeats, floor
 
 
 def main(args) -> int:
-    device, scale, height, width, precisions, repeats = _parse(args)
+    device, scale, height, width, precisions, repeats, floor = _parse(args)
     rows = []
     with tempfile.TemporaryDirectory() as weights_dir:
         for precision in precisions:
             configure(precision)
             for row in (r.strip() for r in args.rows.split(",") if r.strip()):
                 rows.append(bench_row(row, precision, args, scale=scale, height=height, width=width, device=device,
-                                      repeats=repeats, weights_dir=weights_dir))
+                                      repeats=repeats, weights_dir=weights_dir, floor=floor))
     print(f"focusgs bench model on {device_name(device)}; {scale} presets at {height}x{width}, batch 1, untrained "
           f"weights, medians of {repeats} runs after {args.warmup} warm-up; render = 18 target views; stages "
           f"synchronised separately" + (f"; overrides {args.overrides}" if args.overrides else ""))
@@ -234,8 +236,8 @@ def main(args) -> int:
     if args.train_step:
         cols += ["train_step_ms", "train_it_per_s", "train_peak_memory_mb"]
     print_table(rows, cols)
-    if args.floor:
-        print(f"\noperator-level floors [ms] on {rows[0]['floor_card']} (one kernel per operator at the card's peak "
+    if floor:
+        print(f"\noperator-level floors [ms] on {floor} (one kernel per operator at the card's peak "
               "rates; focusgs_warp/bench/roofline.py), beside the medians above:")
         print_table(rows, ["row", "precision", *[f"{s}_floor_ms" for s in STAGES]])
     write_json(args.out, {"benchmark": "model", "device": device_name(device), "scale": scale,

@@ -25,6 +25,7 @@ import contextlib
 import torch
 import warp as wp
 from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import flop_registry
 
 # peak rates of the cards: NVIDIA's datasheets (dense tensor-core FLOP/s, HBM bytes/s); special functions (exp2 on the
 # SFUs, ~3.9e12/s on an H100 SXM: the FlashAttention-3 paper, ../shared/reference/speed_anchors.md), same on H200
@@ -61,7 +62,6 @@ def attention_cost(name: str, args) -> tuple[float, float]:
 
 def op_cost(func, args, kwargs, out, *, tf32: bool, card: dict) -> dict:
     """FLOPs, exponentials, bytes and the roofline time (s) of one dispatched operator on ``card``."""
-    from torch.utils.flop_counter import flop_registry
     name = func._overloadpacket.__name__
     flops = exps = 0.0
     if "scaled_dot_product" in name and "attention" in name:

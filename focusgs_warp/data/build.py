@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from focusgs_warp.atomic import umask_mode, write_bytes_atomic
+from focusgs_warp.atomic import umask_mode
 from focusgs_warp.checks import check_positive_int
 from focusgs_warp.data import pseudo_depth as pdepth
 from focusgs_warp.data import rig as rigmod
@@ -46,6 +46,7 @@ from focusgs_warp.data.scene_gen import GENERATOR_VERSION, TIME_CODES_PER_SECOND
 from focusgs_warp.data.usd_mesh import load_usd_mesh
 from focusgs_warp.errors import DataError
 from focusgs_warp.io.usd_open import open_stage
+from focusgs_warp.report import write_json
 
 FORMAT_VERSION = "focusgs-synthetic/1"
 BUILDER_VERSION = "focusgs-build/1"
@@ -144,10 +145,6 @@ def _write_sample(folder: str, rendered: dict, place: _Placement) -> None:
     finally:
         if os.path.exists(tmp):
             shutil.rmtree(tmp)
-
-
-def _write_json_atomic(path: str, data: dict) -> None:
-    write_bytes_atomic(path, json.dumps(data, indent=1).encode("utf-8"))
 
 
 _COMPATIBLE = ("format", "builder", "scene_generator", "resolution", "spp", "seed")
@@ -269,7 +266,7 @@ def _existing_manifest(split_dir: str, new: dict) -> dict | None:
 def _swap_in(staging: str, split_dir: str, manifest: dict, old: dict | None) -> None:
     """Move the staged samples into the split and write the merged manifest (last, atomically)."""
     if old is None or not os.path.isdir(split_dir):
-        _write_json_atomic(os.path.join(staging, "manifest.json"), manifest)
+        write_json(os.path.join(staging, "manifest.json"), manifest, indent=1)
         os.chmod(staging, umask_mode(0o777))
         if os.path.exists(split_dir):  # overwrite: the old split goes only once the new one is complete
             trash = tempfile.mkdtemp(prefix=".tmp-old-", dir=os.path.dirname(split_dir))
@@ -287,7 +284,7 @@ def _swap_in(staging: str, split_dir: str, manifest: dict, old: dict | None) -> 
             shutil.rmtree(target)
         os.replace(os.path.join(staging, entry["key"]), target)
     manifest["samples"] = kept + manifest["samples"]
-    _write_json_atomic(os.path.join(split_dir, "manifest.json"), manifest)
+    write_json(os.path.join(split_dir, "manifest.json"), manifest, indent=1)
     shutil.rmtree(staging)
 
 

@@ -121,10 +121,8 @@ def sample_queries(
         if not bool(torch.isfinite(lengths).all()):  # the one host read: the total is the count, known here
             raise ValueError("segments: every length must be finite")
         lengths = torch.ones_like(lengths)
-        total = float(lengths.numel())
     cdf = torch.cumsum(lengths, 0)
-    if weighting != "pixel":
-        total = float(cdf[-1])  # the one host read
+    total = float(lengths.numel()) if weighting == "pixel" else float(cdf[-1])  # "length": the one host read
     if not math.isfinite(total) or total <= 0.0:
         raise ValueError(f"segments: total length must be finite and > 0, got {total}")
     positions = torch.empty(n_queries, 3, dtype=torch.float32, device=device)

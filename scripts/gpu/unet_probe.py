@@ -29,6 +29,7 @@ import time
 from dataclasses import replace
 
 import torch
+import torch.nn.functional as F
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
 
@@ -40,8 +41,6 @@ from focusgs_warp.report import write_json  # noqa: E402
 
 def _norm_in_input_dtype(module: torch.nn.Module):
     """``module.forward`` for a GroupNorm / LayerNorm that normalises in its input's dtype under autocast."""
-    import torch.nn.functional as F
-
     def forward(x):
         with torch.autocast(x.device.type, enabled=False):
             w = None if module.weight is None else module.weight.to(x.dtype)
