@@ -63,25 +63,40 @@ class RaySegments:
         return torch.linalg.vector_norm((self.p1 - self.p0).double(), dim=-1)
 
 
+def _inverse_3x3(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(m^-1, det m)`` of a ``[..., 3, 3]`` batch by the adjugate (rows' cross products), elementwise.
+
+    A dozen elementwise operators instead of ``torch.linalg``: no LU factorisation, no library call, no error
+    check that syncs on CUDA (``linalg.inv`` reads its info back). Singular rows give inf / NaN; the caller checks
+    ``det`` first.
+    """
+    r0, r1, r2 = m.unbind(-2)
+    c0, c1, c2 = torch.linalg.cross(r1, r2), torch.linalg.cross(r2, r0), torch.linalg.cross(r0, r1)
+    det = (r0 * c0).sum(-1)
+    return torch.stack((c0, c1, c2), dim=-1) / det[..., None, None], det
+
+
 def camera_frames(Ks: torch.Tensor, viewmats: torch.Tensor, *, checks=()) -> tuple[torch.Tensor, ...]:
     """``K^-1 [V,3,3]``, ``R_c2w [V,3,3]``, ``t_c2w [V,3]`` in float32, inverted in float64.
 
+    ``viewmats`` are read as affine world-to-camera transforms ``[A | t]`` (their bottom row is ignored, as the
+    rasterizer and gsplat ignore it): ``R_c2w = A^-1``, ``t_c2w = -A^-1 t``.
     Raises ValueError naming the argument when a matrix is not finite or singular. ``checks``: more
     ``check_device_values`` pairs of the caller, reported first; all are read back in one host sync.
     """
     k64, w64 = Ks.double(), viewmats.double()
-    k_det, w_det = torch.linalg.det(k64), torch.linalg.det(w64)
+    k_inv, k_det = _inverse_3x3(k64)
+    rot, w_det = _inverse_3x3(w64[:, :3, :3])
     check_device_values([
         *checks,
         finite_check("Ks", Ks),
         finite_check("viewmats", viewmats),
         ((k_det.abs() >= 1e-12).all(), lambda: f"Ks: expected invertible intrinsics, got determinant(s) {k_det.tolist()}"),
         ((w_det.abs() >= 1e-12).all(), lambda: "viewmats: expected invertible world-to-camera matrices, got "
-                                               f"determinant(s) {w_det.tolist()}"),
+                                               f"determinant(s) of the rotation block {w_det.tolist()}"),
     ])
-    c2w = torch.linalg.inv(w64)
-    return (torch.linalg.inv(k64).float().contiguous(), c2w[:, :3, :3].float().contiguous(),
-            c2w[:, :3, 3].float().contiguous())
+    trans = -(rot @ w64[:, :3, 3:]).squeeze(-1)
+    return k_inv.float().contiguous(), rot.float().contiguous(), trans.float().contiguous()
 
 
 def _check_inputs(depth, mask, Ks, viewmats, kappa_rel, kappa_abs, near_min):

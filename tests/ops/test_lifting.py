@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from focusgs_warp.ops.lifting import lift_segments
+from focusgs_warp.ops.lifting import camera_frames, lift_segments
 from focusgs_warp.reference.ambiguity import lift_segments_reference
 
 FIELDS = ("p0", "p1", "origins", "dirs", "depth", "t_near", "t_far", "view_index", "pixel_index")
@@ -53,6 +53,21 @@ def test_matches_numpy_reference(device, kappa_rel, kappa_abs, near_min):
             np.testing.assert_allclose(got, ref[name], rtol=2e-5, atol=2e-5, err_msg=name)
     assert seg.image_size == (9, 13)
 
+
+def test_camera_frames_match_numpy_inverse(device):
+    """K^-1 and the inverted affine viewmat equal numpy's LU inverse, for skewed K and sheared, scaled viewmats."""
+    g = torch.Generator().manual_seed(3)
+    Ks = torch.eye(3, dtype=torch.float64).repeat(4, 1, 1)
+    Ks[:, :2] = torch.rand(4, 2, 3, generator=g, dtype=torch.float64) * 50 + 1
+    viewmats = torch.eye(4, dtype=torch.float64).repeat(4, 1, 1)
+    viewmats[:, :3] = torch.randn(4, 3, 4, generator=g, dtype=torch.float64)
+    viewmats[0, :3, :3] = -torch.eye(3, dtype=torch.float64)  # det -1
+    k_inv, rot, trans = camera_frames(Ks.float().to(device), viewmats.float().to(device))
+    c2w = np.linalg.inv(viewmats.float().double().numpy())
+    np.testing.assert_allclose(k_inv.cpu().numpy(), np.linalg.inv(Ks.float().double().numpy()), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(rot.cpu().numpy(), c2w[:, :3, :3], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(trans.cpu().numpy(), c2w[:, :3, 3], rtol=1e-5, atol=1e-5)
+    assert k_inv.dtype == rot.dtype == trans.dtype == torch.float32
 
 def test_camera_depth_and_pixel(device):
     """In camera space p0/p1 sit at z = t_near/t_far and project back to their pixel centre."""
