@@ -7,7 +7,7 @@
 2. ``focusgs train`` in a subprocess; after ``--minutes`` it gets SIGTERM, saves a checkpoint and stops (the
    schedule is ``trainer.max_steps``: choose it so the run ends inside the budget, then SIGTERM never fires).
 3. ``focusgs eval`` on the test split (fixed bins of streets training never sees), fp32; with ``--bf16-check``
-   also the PSNR between fp32 and bf16 renders of the same bins.
+   also the per-view PSNR between fp32 and bf16 renders of the same bins, on the same anchors and on bf16's own draw.
 4. Into ``--out`` (few files: one GPU call sends back at most 8): summary.json (the eval JSON, the run, the last
    logged training scalars), compare.png (novel views of test bin 0: GT | render | depth | where G_comp acts),
    and unless ``--no-weights`` the weights (fp16, weights only, with the run config) as ``weights.pt`` or,
@@ -62,21 +62,14 @@ def export_parts(ckpt_path: str, out: str) -> list[str]:
 
 
 def bf16_check(model, data, device: str, bins: int) -> dict:
-    """PSNR between fp32 and bf16 renders of the first test bins of ``data`` (same model, same queries)."""
-    import torch
+    """Per-view PSNR between bf16 and fp32 renders of the first test bins of ``data``
+    (``focusgs_warp.eval.precision_check``: on the fp32 anchors, on bf16's own draw, and fp32 on another draw)."""
+    from focusgs_warp.eval.precision_check import bf16_agreement
 
-    from focusgs_warp.eval.metrics import psnr
-    from focusgs_warp.precision import autocast
-
-    out = []
-    for i in range(min(bins, len(data))):
-        s = data[i].to(device)
-        imgs = {}
-        for p in ("fp32", "bf16"):
-            with torch.no_grad(), autocast(device, p):
-                imgs[p] = model(s).render(s.targets).rgb.clamp(0, 1)
-        out.append(float(psnr(imgs["bf16"], imgs["fp32"]).mean()))
-    return {"psnr_bf16_vs_fp32": out, "min": min(out)}
+    rows = [bf16_agreement(model, data[i].to(device)) for i in range(min(bins, len(data)))]
+    out = {name: [r[name] for r in rows] for name in rows[0]}
+    out["min"] = {name: min(min(v) for v in per_bin) for name, per_bin in out.items()}
+    return out
 
 
 def main() -> int:

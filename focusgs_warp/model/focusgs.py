@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import nn
@@ -29,7 +29,9 @@ from focusgs_warp.model.completion import CompletionConfig, TargetedCompletion
 from focusgs_warp.model.decoder import Render, render
 from focusgs_warp.model.gaussians import Gaussians
 from focusgs_warp.model.pixel_branch import PixelBranch, PixelBranchConfig
-from focusgs_warp.model.query_sources import HEAD_SOURCES, AmbiguityConfig, QuerySource, mask_head, sample_anchors
+from focusgs_warp.model.query_sources import (
+    HEAD_SOURCES, AmbiguityConfig, Anchors, QuerySource, mask_head, sample_anchors,
+)
 from focusgs_warp.model.sky import Sky, SkyConfig, SkyHead
 from focusgs_warp.model.volume_branch import VolumeBranch, VolumeBranchConfig
 
@@ -120,6 +122,13 @@ class Reconstruction:
         """G_final = G_base U extra (base first)."""
         return self.base if self.extra is None else Gaussians.cat([self.base, self.extra])
 
+    def query_anchors(self) -> Anchors | None:
+        """The completion's anchors with their mask, to pass as ``FocusGS.forward(anchors=...)``; None without them."""
+        if self.anchors is None:
+            return None
+        return Anchors(positions=self.anchors, mask=self.mask, n_segments=self.n_segments,
+                       used_fallback=self.used_fallback)
+
     def parts(self) -> dict[str, Gaussians]:
         """Named parts for export (USD prims): Base, and Completion or Volume when present."""
         out = {"Base": self.base}
@@ -154,15 +163,24 @@ class FocusGS(nn.Module):
         if config.completion is not None and config.completion.pixel_level:
             self.pixel_level = nn.Conv2d(config.pixel.unet_channels[0], config.backbone.fpn_channels, 1)
 
-    def forward(self, sample: Sample, *, generator: torch.Generator | None = None, stage=None) -> Reconstruction:
+    def forward(self, sample: Sample, *, generator: torch.Generator | None = None, stage=None,
+                anchors: Anchors | None = None) -> Reconstruction:
         """Reconstruct one sample from its input views.
 
         ``generator`` (a CPU torch.Generator) makes query sampling reproducible; by default it is
         seeded from the sample key in eval mode and torch's global RNG is used in training.
+        ``anchors``: completion queries to use instead of sampling them, e.g. another reconstruction's
+        ``recon.query_anchors()``, to compare two precisions or two checkpoints on the same queries (the draw
+        of N_q points from the mask is discontinuous: one pixel more in the mask moves many of them).
         ``stage``: an optional ``stage(name) -> context manager`` wrapped around each part ("backbone",
         "pixel", "queries", "completion", "volume"), e.g. the per-stage timer of ``focusgs bench model``.
         """
         stage = stage or contextlib.nullcontext  # nullcontext(name): a no-op stage
+        if anchors is not None and not isinstance(anchors, Anchors):
+            raise TypeError(f"anchors: expected Anchors (Reconstruction.query_anchors()) or None, "
+                            f"got {type(anchors).__name__}")
+        if anchors is not None and self.completion is None:
+            raise ValueError("anchors: this model has no completion branch to take them, expected None")
         views = sample.inputs
         H, W = views.height, views.width
         with stage("backbone"):
@@ -177,8 +195,12 @@ class FocusGS(nn.Module):
         if self.completion is not None:
             if generator is None and not self.training:
                 generator = torch.Generator().manual_seed(zlib.crc32(sample.key.encode()))
-            with stage("queries"):
-                anchors = sample_anchors(self.config, recon, sample, generator)
+            if anchors is None:
+                with stage("queries"):
+                    anchors = sample_anchors(self.config, recon, sample, generator)
+            else:
+                means = recon.base.means
+                anchors = replace(anchors, positions=anchors.positions.to(means), mask=anchors.mask.to(means.device))
             with stage("completion"):
                 n_levels = self.config.completion.attention.num_levels
                 maps = list(levels[:n_levels])

@@ -86,6 +86,26 @@ def test_deterministic_with_seed():
     torch.testing.assert_close(outs[0], outs[1], rtol=0, atol=0)
 
 
+def test_given_anchors_replace_the_draw():
+    """forward(anchors=recon.query_anchors()) reuses them exactly, whatever the generator; bad anchors raise."""
+    torch.manual_seed(3)
+    model = FocusGS(tiny_config("focusgs")).eval()
+    sample = tiny_sample()
+    with torch.no_grad():
+        ref = model(sample)
+        other = model(sample, generator=torch.Generator().manual_seed(99))
+        again = model(sample, generator=torch.Generator().manual_seed(99), anchors=ref.query_anchors())
+    assert not torch.equal(other.anchors, ref.anchors)  # a different draw ...
+    torch.testing.assert_close(again.anchors, ref.anchors, rtol=0, atol=0)  # ... unless the anchors are given
+    torch.testing.assert_close(again.gaussians.means, ref.gaussians.means, rtol=0, atol=0)
+    assert torch.equal(again.mask, ref.mask) and again.n_segments == ref.n_segments > 0
+    with pytest.raises(TypeError, match="anchors: expected Anchors"):
+        model(sample, anchors=ref.anchors)
+    baseline = FocusGS(tiny_config("pixel_baseline")).eval()
+    assert baseline(sample).query_anchors() is None
+    with pytest.raises(ValueError, match="anchors: this model has no completion"):
+        baseline(sample, anchors=ref.query_anchors())
+
 def test_all_rows_have_presets_and_bad_configs_fail():
     """Every row builds; mismatched channels and unknown rows raise errors naming the field."""
     for row in ROWS:
