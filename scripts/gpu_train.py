@@ -61,17 +61,6 @@ def export_parts(ckpt_path: str, out: str) -> list[str]:
     return parts
 
 
-def bf16_check(model, data, device: str, bins: int) -> dict:
-    """Per-view PSNR between bf16 and fp32 renders of the first test bins of ``data``
-    (``focusgs_warp.eval.precision_check``: on the fp32 anchors, on bf16's own draw, and fp32 on another draw)."""
-    from focusgs_warp.eval.precision_check import bf16_agreement
-
-    rows = [bf16_agreement(model, data[i].to(device)) for i in range(min(bins, len(data)))]
-    out = {name: [r[name] for r in rows] for name in rows[0]}
-    out["min"] = {name: min(min(v) for v in per_bin) for name, per_bin in out.items()}
-    return out
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--row", required=True)
@@ -107,6 +96,7 @@ def main() -> int:
     from focusgs_warp.eval.compare import save_compare
     from focusgs_warp.data.registry import open_dataset
     from focusgs_warp.restore import model_from_checkpoint
+    from focusgs_warp.eval.precision_check import bf16_agreement_bins
 
     model, rcfg, _ = model_from_checkpoint(ckpt, device=a.device)
     test = open_dataset(rcfg.data, "test")  # the online kind loads its streets once, for both uses below
@@ -114,7 +104,7 @@ def main() -> int:
     with torch.no_grad():
         save_compare(model(sample), sample, os.path.join(a.out, "compare.png"))
     if a.bf16_check:
-        summary["bf16"] = bf16_check(model, test, a.device, 4)
+        summary["bf16"] = bf16_agreement_bins(model, test, a.device, 4)
     if not a.no_weights:
         summary["weights"] = [os.path.basename(x) for x in export_parts(ckpt, a.out)]
     with open(os.path.join(a.work, f"{a.row}_eval.json")) as f:

@@ -52,4 +52,13 @@ def bf16_agreement(model, sample) -> dict[str, list[float]]:
     return out
 
 
-__all__ = ["bf16_agreement"]
+def bf16_agreement_bins(model, data, device, bins: int) -> dict:
+    """:func:`bf16_agreement` of the first ``bins`` samples of ``data`` (a dataset), moved to ``device``:
+    ``{name: [per bin [per view]]}`` plus ``"min"``, each name's lowest view over all bins."""
+    rows = [bf16_agreement(model, data[i].to(device)) for i in range(min(bins, len(data)))]
+    out = {name: [r[name] for r in rows] for name in rows[0]}
+    out["min"] = {name: min(min(v) for v in per_bin) for name, per_bin in out.items()}
+    return out
+
+
+__all__ = ["bf16_agreement", "bf16_agreement_bins"]
