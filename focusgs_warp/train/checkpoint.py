@@ -327,8 +327,33 @@ def load_checkpoint(
                             config=state["config"], extra=state["extra"], rng=state["rng"])
 
 
+def init_weights(model: nn.Module, path: str | os.PathLike) -> dict[str, list[str]]:
+    """Copy into ``model`` the weights of a checkpoint (a training one or an :func:`export_weights` file) whose
+    names and shapes match: a fresh run starting from another run's weights (``trainer.init_from``).
+
+    Entries of equal name and shape are copied (cast to the model's dtype: a float16 export loads into float32);
+    a name present in both with another shape raises CheckpointError naming it; names on one side only are
+    returned, not loaded: ``{"loaded", "missing" (the model's, left as initialised), "unexpected" (the file's)}``.
+    """
+    path = os.fspath(path)
+    saved = read_checkpoint(path)["model"]
+    own = unwrap_model(model).state_dict()
+    wrong = [f"{k} {list(saved[k].shape)} vs {list(v.shape)}" for k, v in own.items()
+             if k in saved and saved[k].shape != v.shape]
+    if wrong:
+        raise CheckpointError(f"{path}: {len(wrong)} weight(s) of another shape than the model's (file vs model): "
+                              + "; ".join(wrong[:5]) + (" ..." if len(wrong) > 5 else ""))
+    loaded = [k for k in own if k in saved]
+    with torch.no_grad():
+        for k in loaded:
+            own[k].copy_(saved[k])
+    return {"loaded": loaded, "missing": [k for k in own if k not in saved],
+            "unexpected": [k for k in saved if k not in own]}
+
+
 __all__ = [
     "FORMAT", "CheckpointError", "LoadedCheckpoint", "capture_rng_state", "checkpoint_path", "export_weights",
+    "init_weights",
     "latest_checkpoint",
     "latest_intact_checkpoint", "list_checkpoints", "load_checkpoint", "prune_checkpoints", "read_checkpoint",
     "remove_temp_files", "restore_rng_state",

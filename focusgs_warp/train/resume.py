@@ -28,8 +28,8 @@ from focusgs_warp.train.schedule import WarmupCosine
 
 TRAINER_FREE = frozenset({"max_steps", "log_every", "preview_every", "checkpoint_every", "keep_checkpoints",
                           "out_dir", "num_workers", "progress_bar", "tensorboard", "device",
-                          "find_unused_parameters"})
-"""TrainerConfig fields that may change on resume."""
+                          "find_unused_parameters", "init_from"})
+"""TrainerConfig fields that may change on resume (``init_from`` is read only by a fresh run)."""
 RUN_FREE = frozenset({"data.root", "data.eval_split", "model.backbone.weights_path"})
 """Run-config fields outside ``trainer`` that may change on resume (a moved dataset, the eval split, the
 path of the pretrained backbone weights, which are read only at initialisation)."""

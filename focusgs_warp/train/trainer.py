@@ -48,8 +48,8 @@ from focusgs_warp.precision import configure as configure_precision
 from focusgs_warp.train import distributed as du
 from focusgs_warp.errors import UserError
 from focusgs_warp.train import resume as resume_policy
-from focusgs_warp.train.checkpoint import (capture_rng_state, checkpoint_path, latest_checkpoint, load_checkpoint,
-                                           read_checkpoint, remove_temp_files, save_checkpoint)
+from focusgs_warp.train.checkpoint import (capture_rng_state, checkpoint_path, init_weights, latest_checkpoint,
+                                           load_checkpoint, read_checkpoint, remove_temp_files, save_checkpoint)
 from focusgs_warp.train.logging import TrainLogger
 from focusgs_warp.train.schedule import WarmupCosine, param_groups
 from focusgs_warp.train.trainer_config import TrainerConfig
@@ -187,6 +187,7 @@ class Trainer:
             raise ValueError(f"amp: mixed precision needs a CUDA device, got {self.device} (set amp=False)")
         configure_precision(cfg.precision)
         self.model = model.to(self.device)
+        self.frozen = freeze(self.model, cfg.freeze)
         groups = param_groups(self.model, lr=cfg.lr, weight_decay=cfg.weight_decay,
                               backbone_prefixes=cfg.backbone_prefixes, backbone_lr_mult=cfg.backbone_lr_mult)
         self.optimizer = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -226,7 +227,7 @@ class Trainer:
             self._resume(resume)
         else:
             self._start_fresh()
-        self.model.train()
+        self._train_mode()
         model = self._wrap()
         logger = TrainLogger(self.cfg.out_dir, enabled=du.is_main_process(), total=self.cfg.max_steps,
                              initial=self.step, progress=self.cfg.progress_bar, tensorboard=self.cfg.tensorboard)
@@ -265,6 +266,17 @@ class Trainer:
         np.random.seed(seed)
         torch.manual_seed(seed)
         self.step = 0
+        if self.cfg.init_from is not None:
+            report = init_weights(self.model, self.cfg.init_from)
+            log.info("init_from %s: %d weights loaded; %d of the model's not in it (left as initialised)%s; "
+                     "%d of its not in the model", self.cfg.init_from, len(report["loaded"]), len(report["missing"]),
+                     _few(report["missing"]), len(report["unexpected"]))
+
+    def _train_mode(self) -> None:
+        """Training mode, but the modules ``cfg.freeze`` covers stay in eval mode (BatchNorm statistics, dropout)."""
+        self.model.train()
+        for module in self.frozen:
+            module.eval()
 
     def _wrap(self) -> nn.Module:
         if not self.info.distributed:
@@ -365,7 +377,7 @@ class Trainer:
                 with self._autocast():
                     images = self.preview_fn(self.model, batch)
             finally:
-                self.model.train()
+                self._train_mode()
         if not isinstance(images, Mapping):
             raise TypeError(f"preview_fn: expected a dict of images, got {type(images).__name__}")
         logger.log_images(self.step, images)
@@ -434,6 +446,27 @@ class Trainer:
         """Use ``schedule`` from the current step on (the optimiser's current lr is left as restored)."""
         self.schedule = schedule
         self.scheduler.lr_lambdas = [lambda step: schedule(step) for _ in self.scheduler.lr_lambdas]
+
+
+def freeze(model: nn.Module, prefixes) -> list[nn.Module]:
+    """``requires_grad=False`` for the parameters whose names start with one of ``prefixes``; returns the modules
+    they cover (name + "." starts with a prefix), which training keeps in eval mode. A prefix naming no parameter
+    is a ValueError (a typo would otherwise train everything)."""
+    if not prefixes:
+        return []
+    named = dict(model.named_parameters())
+    for prefix in prefixes:
+        if not any(name.startswith(prefix) for name in named):
+            raise ValueError(f"freeze: prefix {prefix!r} names no parameter of the model "
+                             f"(its top-level modules: {sorted({n.split('.')[0] for n in named})})")
+    for name, param in named.items():
+        if name.startswith(tuple(prefixes)):
+            param.requires_grad_(False)
+    return [m for name, m in model.named_modules() if name and (name + ".").startswith(tuple(prefixes))]
+
+
+def _few(names: list[str]) -> str:
+    return f" ({', '.join(names[:4])}{', ...' if len(names) > 4 else ''})" if names else ""
 
 
 def _check_loss_output(out) -> tuple[torch.Tensor, dict[str, float]]:

@@ -60,6 +60,15 @@ class TrainerConfig:
     """Show a tqdm bar with loss and it/s on rank 0."""
     tensorboard: bool = True
     """Write TensorBoard events (skipped with a warning when tensorboard is not installed)."""
+    init_from: str | None = None
+    """A checkpoint (``focusgs train``'s, or a weights-only export) whose model weights a fresh run starts from;
+    ignored on resume, where the run's own checkpoint wins. Weights of equal name and shape are copied, a name
+    with another shape is an error, names on one side only are logged (e.g. a depth-init run's weights into
+    FocusGS: everything but the completion blocks)."""
+    freeze: tuple[str, ...] = ()
+    """Parameter-name prefixes not to train (``requires_grad=False``, left out of the optimiser; the modules they
+    cover stay in eval mode, so BatchNorm statistics and dropout are frozen too), e.g. ``[backbone., pixel., sky.]``
+    with ``init_from`` to train completion alone on a trained base. Each prefix must name a parameter."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -68,6 +77,10 @@ class TrainerConfig:
         for name, minimum in ints.items():
             if getattr(self, name) < minimum:
                 raise ValueError(f"{name}: expected an int >= {minimum}, got {getattr(self, name)!r}")
+        if not all(self.freeze):
+            raise ValueError(f"freeze: expected non-empty parameter-name prefixes, got {list(self.freeze)!r}")
+        if self.init_from == "":
+            raise ValueError("init_from: expected a checkpoint path or null, got ''")
         if self.keep_checkpoints is not None and self.keep_checkpoints < 1:
             raise ValueError(f"keep_checkpoints: expected an int >= 1 or None, got {self.keep_checkpoints!r}")
         for name in ("lr", "backbone_lr_mult", "weight_decay", "min_lr_ratio", "grad_clip"):

@@ -261,3 +261,58 @@ def test_move_to_device_handles_nested_and_to_objects():
 
     out = move_to_device({"a": [torch.zeros(1), (torch.ones(1), 3)], "b": Box(), "c": "s"}, torch.device("cpu"))
     assert out["b"].moved == torch.device("cpu") and out["c"] == "s" and out["a"][1][1] == 3
+
+
+class TinyPlus(Tiny):
+    """Tiny with one module more, as FocusGS is a depth-init model with completion blocks more."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.extra = nn.Linear(4, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(x) + self.extra(x)
+
+
+def test_init_from_loads_matching_weights_and_freeze_keeps_them(tmp_path, caplog):
+    """A fresh run from another run's weights: equal names copied, the new module left as initialised; frozen
+    prefixes keep their loaded values and eval mode while the rest trains; init_from is ignored on resume."""
+    first = _model()
+    Trainer(first, Pairs(), mse_loss, _cfg(tmp_path, "a")).fit()
+    source = latest_checkpoint(str(tmp_path / "a" / "checkpoints"))
+    torch.manual_seed(5)
+    plus = TinyPlus()
+    extra_init = _params(plus.extra)
+    cfg = _cfg(tmp_path, "b", max_steps=3, init_from=source, freeze=["backbone."])
+    with caplog.at_level("INFO", logger="focusgs_warp.train"):
+        trainer = Trainer(plus, Pairs(), mse_loss, cfg)
+        assert all("backbone" not in group["name"] for group in trainer.optimizer.param_groups)
+        trainer.fit()
+    assert "init_from" in caplog.text and "6 weights loaded" in caplog.text and "extra.weight" in caplog.text
+    _assert_same(_params(plus.backbone), _params(first.backbone))  # loaded, then never stepped
+    assert not plus.backbone.training and plus.head.training  # frozen modules stay in eval mode (dropout off)
+    assert not all(torch.equal(a, b) for a, b in zip(_params(plus.head), _params(first.head)))  # trained on
+    assert not all(torch.equal(a, b) for a, b in zip(_params(plus.extra), extra_init))
+    # resume: the run's own checkpoint wins, init_from is not even read
+    again = TinyPlus()
+    moved = _cfg(tmp_path, "b", max_steps=4, init_from=str(tmp_path / "gone.pt"), freeze=["backbone."])
+    assert Trainer(again, Pairs(), mse_loss, moved).fit(resume=True).step == 4
+
+
+def test_init_from_and_freeze_errors(tmp_path):
+    Trainer(_model(), Pairs(), mse_loss, _cfg(tmp_path, "a", max_steps=2)).fit()
+    source = latest_checkpoint(str(tmp_path / "a" / "checkpoints"))
+
+    class Wider(Tiny):
+        def __init__(self) -> None:
+            super().__init__()
+            self.head[1] = nn.Linear(16, 2)
+
+    with pytest.raises(Exception, match=r"another shape.*head\.1\.weight \[1, 16\] vs \[2, 16\]"):
+        Trainer(Wider(), Pairs(), mse_loss, _cfg(tmp_path, "w", init_from=source)).fit()
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        Trainer(_model(), Pairs(), mse_loss, _cfg(tmp_path, "m", init_from=str(tmp_path / "nope.pt"))).fit()
+    with pytest.raises(ValueError, match=r"freeze: prefix 'backbon\.' names no parameter.*'backbone', 'head'"):
+        Trainer(_model(), Pairs(), mse_loss, _cfg(tmp_path, "t", freeze=["backbon."]))
+    with pytest.raises(ValueError, match="no trainable parameter"):
+        Trainer(_model(), Pairs(), mse_loss, _cfg(tmp_path, "all", freeze=["backbone.", "head."]))
