@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import signal
 import sys
 
@@ -98,6 +99,7 @@ def main(args) -> int:
     if args.print_config:
         print(config_yaml(cfg), end="")
         return 0
+    _show_trainer_log()
     info = setup_distributed(cfg.trainer.device)
     try:
         code = _train(args, cfg, info)
@@ -106,6 +108,16 @@ def main(args) -> int:
     if info.distributed:  # a torchrun worker leaves without interpreter finalization (exit_worker says why)
         exit_worker(code)
     return code
+
+
+def _show_trainer_log() -> None:
+    """The trainer's INFO lines (init_from's report, "resumed from", the final checksum) on stderr, once."""
+    logger = logging.getLogger("focusgs_warp.train")
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
 
 
 def _train(args, cfg, info) -> int:

@@ -38,6 +38,25 @@ def test_two_fresh_runs_give_bitwise_equal_weights(tmp_path, tiny_dataset):
         assert torch.equal(weights[0][key], weights[1][key]), key
 
 
+def test_focusgs_starts_from_a_depth_init_run_with_its_base_frozen(tmp_path, tiny_dataset, capsys):
+    """`focusgs train --row focusgs trainer.init_from=<depth_init run> trainer.freeze=[...]`: the shared weights are
+    copied and stay, completion is new; stderr reports what was loaded."""
+    args = tiny_train_args(tiny_dataset, str(tmp_path / "b"), "trainer.max_steps=2")
+    args[args.index("focusgs")] = "depth_init"
+    args = [a for a in args if not a.startswith("model.completion.")]
+    assert main(args) == 0
+    source = list_checkpoints(tmp_path / "b" / "checkpoints")[-1]
+    frozen = "trainer.freeze=[backbone.,pixel.]"
+    assert main(tiny_train_args(tiny_dataset, str(tmp_path / "d"), "trainer.max_steps=2",
+                                f"trainer.init_from={source}", frozen)) == 0
+    err = capsys.readouterr().err
+    assert f"init_from {source}:" in err and "completion." in err  # the new blocks are listed as not loaded
+    base, d = read_checkpoint(source)["model"], read_checkpoint(list_checkpoints(tmp_path / "d" / "checkpoints")[-1])["model"]
+    assert any(k.startswith("completion.") for k in d) and not any(k.startswith("completion.") for k in base)
+    for key in base:
+        if key.startswith(("backbone.", "pixel.")):
+            assert torch.equal(base[key], d[key]), key
+
 def test_provenance_says_what_the_run_used(tmp_path):
     """The checkpoint's provenance: backbone weights file vs random, and LPIPS off / dropped / used."""
     import torchvision
