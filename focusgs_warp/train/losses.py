@@ -25,6 +25,10 @@ Options beyond the paper's text (measured choices, see the README):
   input views) or ``"targets"``: the RGB terms at every target view (novel ones included), each with its
   own mask from its rendered depth (focusgs_warp.train.objective), the depth term at the input views;
   ``"novel"``: the same at the novel targets only (the re-rendered inputs left out).
+- ``comp_render``: what the masked terms render. ``"alone"`` (the paper): G_comp alone on black. ``"union"``:
+  G_final (with the sky) at the input views, so the masked terms up-weight the mask's pixels in the final render,
+  where G_base and G_comp share them, instead of asking G_comp to reproduce them by itself. Only with
+  ``comp_views="inputs"``.
 - ``comp_depth``: ``"confidence"`` weights |depth error| by the pseudo-depth confidence (Omni-Scene), which
   is lowest exactly inside the ambiguity mask; ``"robust"`` is unweighted over pixels with a valid pseudo
   depth and uses ``c log(1 + |e| / c)`` (``c = comp_depth_scale`` m), so the wrong, blurred pseudo depth
@@ -52,6 +56,13 @@ class MaskedLpips(str, Enum):
 
     MASKED_IMAGE = "masked_image"  # LPIPS(rgb * m, target * m), both images zeroed outside the mask
     SPATIAL = "spatial"  # the per-pixel LPIPS map averaged over the masked pixels
+
+
+class CompRender(str, Enum):
+    """What the masked terms of L_comp render (module docstring)."""
+
+    ALONE = "alone"  # the paper: G_comp alone, on black
+    UNION = "union"  # G_final = G_base U G_comp (and the sky), inside the same mask
 
 
 class CompViews(str, Enum):
@@ -89,6 +100,11 @@ class LossConfig:
     comp_views: CompViews = CompViews.INPUTS
     """Views of G_comp's own terms: "inputs" (the paper), "targets" or "novel" (module docstring). At tiny scale (CPU, step
     200) "targets" trained to 17.76 dB PSNR vs 19.38 for "inputs" (docs/results/tables_tiny_after_fidelity.md)."""
+    comp_render: CompRender = CompRender.ALONE
+    """What L_comp's masked terms render at the input views: "alone" (the paper: G_comp alone on black, so it must
+    reproduce the masked pixels by itself) or "union" (G_final with the sky: the masked pixels weigh more in the
+    loss, and G_base and G_comp share them). On a frozen trained base at the CPU tiny scale "alone" made G_comp
+    cost 1.9 dB inside the regions (docs/results/cpu_online_tiny.md, "Completion on a trained base")."""
     comp_depth: CompDepth = CompDepth.ROBUST
     """Masked depth term: "robust" (default) or "confidence" (weighted, Omni-Scene; module docstring). Measured on
     4 bins at 224x400 (docs/results/query_budget.md): inside the mask the pseudo depth's median relative error is
@@ -123,6 +139,9 @@ class LossConfig:
                      "lambda_sky", "lambda_sky_rgb"):
             if not 0 <= getattr(self, name) < float("inf"):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {getattr(self, name)!r}")
+        if self.comp_render is CompRender.UNION and self.comp_views is not CompViews.INPUTS:
+            raise ValueError(f"comp_render: 'union' is taken at the input views, so it needs comp_views='inputs', "
+                             f"got comp_views={self.comp_views.value!r}")
         if self.comp_off_last < 0:
             raise ValueError(f"comp_off_last: expected an integer >= 0 (steps), got {self.comp_off_last!r}")
         if not 0 < self.comp_depth_scale < float("inf"):

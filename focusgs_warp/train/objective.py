@@ -14,6 +14,8 @@
 - The mask is the one the queries were lifted from (the ambiguity manifold for FocusGS, the variant's
   mask for the mask rows, the manifold for random-volume queries); for the Omni-like row it is
   Omni-Scene's: input pixels whose pseudo-depth point lies inside the volume range.
+- With ``loss.comp_render="union"`` the masked terms at the inputs render G_final (with the sky) instead of the
+  extra Gaussians alone.
 - ``loss.comp_off_last=N`` leaves the masked terms out for the last N steps of the run (Omni-Scene's schedule);
   the objective then needs ``progress`` (the trainer's step and ``max_steps``).
 - ``loss.lambda_sky`` (with ``model.sky``) adds the mean BCE pushing G_final's alpha to 0 at the input views'
@@ -32,7 +34,7 @@ from focusgs_warp.data.sample import Sample, Views
 from focusgs_warp.geometry import pixel_rays
 from focusgs_warp.model.decoder import Render, render
 from focusgs_warp.model.query_sources import liftable, manifold_mask, mask_head_loss
-from focusgs_warp.train.losses import CompViews
+from focusgs_warp.train.losses import CompRender, CompViews
 
 
 def points_in_range(views: Views, depth: torch.Tensor, volume_range) -> torch.Tensor:
@@ -183,7 +185,8 @@ class Objective:
                                               else cfg.ambiguity.volume_range))
         depth_in = dict(comp_target_depth=sample.pseudo_depth, depth_weights=sample.pseudo_conf)
         if self.loss.config.comp_views is CompViews.INPUTS:
-            extra = render(recon.extra, sample.inputs)
+            union = self.loss.config.comp_render is CompRender.UNION
+            extra = recon.render(sample.inputs) if union else render(recon.extra, sample.inputs)
             return dict(comp_rgb=extra.rgb, comp_target_rgb=sample.inputs.images, comp_depth=extra.depth,
                         ambiguity_mask=mask, **depth_in)
         masks = target_masks(cfg, full, sample.targets, volume=recon.volume is not None)

@@ -121,6 +121,29 @@ def test_comp_loss_sees_novel_views_with_comp_views_targets():
         assert torch.isfinite(terms["comp_depth"])
 
 
+def test_comp_render_union_takes_the_masked_terms_on_g_final():
+    """comp_render="union": comp_l1 is the masked L1 of G_final (sky included) at the inputs, and it sends gradient
+    to G_base; "alone" (the paper) renders G_comp alone, which G_base's means never touch."""
+    import pytest
+
+    from focusgs_warp.model.focusgs import render
+
+    torch.manual_seed(0)
+    model = FocusGS(tiny_config("focusgs")).train()
+    sample = tiny_sample()
+    for mode in ("alone", "union"):
+        obj = Objective(FocusGSLoss(dataclasses.replace(NO_LPIPS, comp_render=mode)))
+        recon = model(sample, generator=torch.Generator().manual_seed(0))
+        terms = obj.terms(model, recon, sample)
+        shown = recon.render(sample.inputs) if mode == "union" else render(recon.completion, sample.inputs)
+        m = recon.mask[..., None].float()
+        want = ((shown.rgb - sample.inputs.images).abs() * m).sum() / (3 * m.sum())
+        torch.testing.assert_close(terms["comp_l1"], want)
+        (grad,) = torch.autograd.grad(terms["comp_l1"], recon.base.means, allow_unused=True)
+        assert (grad is not None and float(grad.abs().sum()) > 0) == (mode == "union"), mode
+    with pytest.raises(ValueError, match="comp_render: 'union' .* comp_views='inputs'"):
+        LossConfig(comp_render="union", comp_views="novel")
+
 def test_comp_views_novel_needs_a_novel_target():
     """comp_views="novel" on a sample without novel targets is an error naming sample.novel."""
     import pytest
