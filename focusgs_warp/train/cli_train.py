@@ -110,11 +110,24 @@ def main(args) -> int:
     return code
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is when a record comes (as ``logging.lastResort`` does), not to the stream
+    of the first call: a second in-process ``main`` (tests, notebooks) may have replaced it."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
 def _show_trainer_log() -> None:
     """The trainer's INFO lines (init_from's report, "resumed from", the final checksum) on stderr, once."""
     logger = logging.getLogger("focusgs_warp.train")
-    if not logger.handlers:
-        handler = logging.StreamHandler(sys.stderr)
+    if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
+        handler = _StderrHandler()
         handler.setFormatter(logging.Formatter("%(message)s"))
         logger.addHandler(handler)
         logger.setLevel(logging.INFO)
