@@ -1,8 +1,9 @@
 """How much the camera geometry's precision under bf16 autocast moves a trained model's renders.
 
-Renders one sample three ways with the same weights and queries: fp32; bf16 autocast as the code runs now
-(camera geometry in full precision, ``geometry.full_precision``); and bf16 with the geometry as it ran before that
-fix (the undecorated functions, ``__wrapped__``, patched back in: the deformable attention's key points and
+Renders one sample three ways with the same weights and the same seed of the query draw (each run draws from its
+own mask, so bf16's anchors can differ from fp32's: ``scripts/bf16_agreement.py`` compares on shared anchors):
+fp32; bf16 autocast as the code runs now (camera geometry in full precision, ``geometry.full_precision``); and
+bf16 with the geometry as it ran before that fix (the undecorated functions, ``__wrapped__``, patched back in: the deformable attention's key points and
 projections then run as bf16 matmuls). Prints PSNR of each bf16 render against the fp32 one and against the
 ground truth (novel views). CPU is enough (bf16 autocast runs there too)::
 
@@ -57,7 +58,7 @@ def main() -> int:
     renders = {}
     for name, precision, ctx in (("fp32", "fp32", contextlib.nullcontext), ("bf16", "bf16", contextlib.nullcontext),
                                  ("bf16_old_geometry", "bf16", old_geometry)):
-        torch.manual_seed(0)  # the same query draw in every run
+        torch.manual_seed(0)  # the same seed of the query draw in every run (eval mode seeds it from the key)
         with torch.no_grad(), autocast(a.device, precision), ctx():
             renders[name] = model(sample).render(sample.targets).rgb.float().clamp(0, 1)
     gt = sample.targets.images
