@@ -3,9 +3,9 @@
 Renders one sample three ways with the same weights and the same seed of the query draw (each run draws from its
 own mask, so bf16's anchors can differ from fp32's: ``scripts/bf16_agreement.py`` compares on shared anchors):
 fp32; bf16 autocast as the code runs now (camera geometry in full precision, ``geometry.full_precision``); and
-bf16 with the geometry as it ran before that fix (the undecorated functions, ``__wrapped__``, patched back in: the deformable attention's key points and
-projections then run as bf16 matmuls). Prints PSNR of each bf16 render against the fp32 one and against the
-ground truth (novel views). CPU is enough (bf16 autocast runs there too)::
+bf16 with the geometry as it ran before that fix (the undecorated functions, ``__wrapped__``, patched back in:
+the deformable attention's key points and projections then run as bf16 matmuls). Prints PSNR of each bf16
+render against the fp32 one and against the ground truth (novel views). CPU is enough (bf16 autocast runs there too)::
 
     focusgs demo --device cpu --out /tmp/demo      # the demo checkpoint's scene, seed 101
     python scripts/bf16_geometry_check.py --data /tmp/demo/data --out docs/results/bf16_geometry_check.json
