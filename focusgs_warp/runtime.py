@@ -41,6 +41,27 @@ def warp_device(device: torch.device | str) -> str:
     raise ValueError(f"device: expected a CPU or CUDA tensor, got device {device}")
 
 
+# Warp stream wrappers of torch streams, keyed by (device index, CUDA stream handle). A fresh ``wp.Stream`` per
+# scope would register the handle and create a CUDA event for the entry sync on every op; cached, each torch
+# stream is wrapped once and its event reused. Bounded, so user-made streams are not kept alive forever.
+_STREAMS: dict[tuple[int, int], object] = {}
+_STREAMS_MAX = 16
+
+
+def _warp_stream(device: torch.device):
+    """The cached Warp wrapper of torch's current stream on CUDA ``device``."""
+    import warp as wp
+
+    torch_stream = torch.cuda.current_stream(device)
+    key = (torch_stream.device.index, torch_stream.cuda_stream)
+    stream = _STREAMS.get(key)
+    if stream is None:
+        if len(_STREAMS) >= _STREAMS_MAX:
+            _STREAMS.pop(next(iter(_STREAMS)))  # oldest first
+        stream = _STREAMS[key] = wp.stream_from_torch(torch_stream)  # keeps a reference to torch_stream
+    return stream
+
+
 @contextlib.contextmanager
 def stream_scope(device: torch.device | str):
     """Run Warp launches on torch's current stream of ``device`` (no-op on CPU)."""
@@ -50,7 +71,7 @@ def stream_scope(device: torch.device | str):
     if device.type != "cuda":
         yield
         return
-    with wp.ScopedStream(wp.stream_from_torch(device)):
+    with wp.ScopedStream(_warp_stream(device)):
         yield
 
 

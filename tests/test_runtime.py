@@ -1,6 +1,7 @@
 """focusgs_warp.runtime: torch <-> Warp views."""
 
 import numpy as np
+import pytest
 import torch
 import warp as wp
 
@@ -22,3 +23,24 @@ def test_wp_view_of_empty_tensors_with_any_strides():
         assert t.numel() == 0
         view = wp_view(t, vec(3, wp.float32))
         assert view.shape == t.shape[:-1] and view.dtype == vec(3, wp.float32)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="streams need CUDA")
+def test_stream_scope_on_cuda_wraps_each_torch_stream_once_and_runs_on_it():
+    """Ops launch on torch's current stream; its Warp wrapper (and the entry-sync event) is made once per stream."""
+    from focusgs_warp import runtime
+    from focusgs_warp.ops.ambiguity import dilate_mask
+
+    init()
+    mask = torch.rand(2, 64, 96, device="cuda") > 0.97
+    expected = dilate_mask(mask, kernel_size=5)
+    side = torch.cuda.Stream()
+    with torch.cuda.stream(side):
+        first = runtime._warp_stream(torch.device("cuda"))
+        assert first.cuda_stream == side.cuda_stream
+        assert runtime._warp_stream(torch.device("cuda")) is first
+        big = mask.repeat(8, 1, 1)  # queued on the side stream, so the op must wait for it there
+        out = dilate_mask(big, kernel_size=5)
+    torch.cuda.current_stream().wait_stream(side)
+    torch.testing.assert_close(out, expected.repeat(8, 1, 1))
+    assert runtime._warp_stream(torch.device("cuda")).cuda_stream == torch.cuda.current_stream().cuda_stream
