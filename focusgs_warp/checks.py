@@ -51,22 +51,30 @@ def finite_check(name: str, tensor: torch.Tensor) -> tuple[torch.Tensor, str]:
     return torch.isfinite(tensor).all(), f"{name}: contains NaN or inf values"
 
 
-def check_device_values(checks: Sequence[tuple[torch.Tensor, str | Callable[[], str]]]) -> None:
+def check_device_values(checks: Sequence[tuple[torch.Tensor, str | Callable[[], str]]], *,
+                        read: torch.Tensor | None = None) -> int | None:
     """Several conditions on device values, read back to the host at once: one sync on CUDA, not one per check.
 
     ``checks`` are ``(condition, message)`` pairs in the order they are reported: ``condition`` a 0-d bool tensor
     (``torch.isfinite(x).all()``, ``(det.abs() > eps).all()``, ...), all on one device; ``message`` the error text,
     or a callable making it (only called on failure, so a message may read more device values). Raises
     ValueError with the message of the first failing pair.
+
+    ``read``: a 0-d integer tensor on the same device (a count the caller needs on the host) read back in the
+    same transfer and returned as an int; None returns None.
     """
-    if not checks:
-        return
-    flags = torch.stack([cond.reshape(()) for cond, _ in checks])
-    if bool(flags.all()):  # the one host read when everything holds
-        return
-    for good, (_, message) in zip(flags.tolist(), checks):
+    if not checks and read is None:
+        return None
+    values = [cond.reshape(()).to(torch.int64) for cond, _ in checks]
+    if read is not None:
+        if read.dim() != 0 or read.dtype.is_floating_point or read.dtype == torch.bool:
+            raise ValueError(f"read: expected a 0-d integer tensor, got {read.dtype} of shape {list(read.shape)}")
+        values.append(read.to(torch.int64))
+    host = torch.stack(values).tolist()  # the one host read
+    for good, (_, message) in zip(host, checks):
         if not good:
             raise ValueError(message() if callable(message) else message)
+    return host[-1] if read is not None else None
 
 
 def _check_shape(name: str, tensor: torch.Tensor, shape: Sequence[Dim], dims: dict[str, int]) -> None:

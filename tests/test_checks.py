@@ -62,3 +62,17 @@ def test_device_values_report_the_first_failure_and_build_messages_lazily():
     with pytest.raises(ValueError, match="x: contains NaN or inf values"):
         check_device_values([finite_check("w", torch.zeros(2)), finite_check("x", torch.tensor([1.0, float("inf")]))])
     check_device_values([])  # nothing to read
+
+
+def test_device_values_read_a_count_in_the_same_transfer():
+    """``read`` comes back as an int beside the checks (with none, too); a failing check still raises first."""
+    ok, bad = torch.tensor(True), torch.tensor(False)
+    count = torch.tensor([3, 4], dtype=torch.int32).sum()
+    assert check_device_values([(ok, "a")]) is None
+    assert check_device_values([(ok, "a")], read=count) == 7
+    assert check_device_values([], read=torch.tensor(2**40)) == 2**40
+    with pytest.raises(ValueError, match="^a$"):
+        check_device_values([(bad, "a")], read=count)
+    for wrong in (torch.tensor(1.0), torch.tensor(True), torch.tensor([1, 2])):
+        with pytest.raises(ValueError, match=r"read: expected a 0-d integer tensor"):
+            check_device_values([(ok, "a")], read=wrong)

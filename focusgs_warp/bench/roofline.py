@@ -156,9 +156,9 @@ def card_for_device(device: torch.device | str) -> str:
 
 @contextlib.contextmanager
 def counting(counter: Counter):
-    """Within: Warp launches and ``wp.array.numpy`` reads are counted by ``counter`` too (not the torch operators:
-    enter ``counter`` itself for those)."""
-    launch, numpy = wp.launch, wp.array.numpy
+    """Within: Warp launches, ``wp.array.numpy`` and ``torch.Tensor.tolist`` reads are counted by ``counter`` too
+    (not the torch operators: enter ``counter`` itself for those; ``tolist`` reads without dispatching one)."""
+    launch, numpy, tolist = wp.launch, wp.array.numpy, torch.Tensor.tolist
 
     def counted_launch(kernel, *args, **kwargs):
         counter.warp[counter.stage] += 1
@@ -171,11 +171,16 @@ def counting(counter: Counter):
         counter.sync_names[counter.stage]["wp.array.numpy"] += 1
         return numpy(array)
 
-    wp.launch, wp.array.numpy = counted_launch, counted_numpy
+    def counted_tolist(tensor):  # a tensor read back to the host as Python values: a sync on CUDA
+        counter.syncs[counter.stage] += 1
+        counter.sync_names[counter.stage]["tolist"] += 1
+        return tolist(tensor)
+
+    wp.launch, wp.array.numpy, torch.Tensor.tolist = counted_launch, counted_numpy, counted_tolist
     try:
         yield counter
     finally:
-        wp.launch, wp.array.numpy = launch, numpy
+        wp.launch, wp.array.numpy, torch.Tensor.tolist = launch, numpy, tolist
 
 
 def summary(counter: Counter) -> dict:

@@ -76,27 +76,33 @@ def _inverse_3x3(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.stack((c0, c1, c2), dim=-1) / det[..., None, None], det
 
 
-def camera_frames(Ks: torch.Tensor, viewmats: torch.Tensor, *, checks=()) -> tuple[torch.Tensor, ...]:
+def camera_frames(Ks: torch.Tensor, viewmats: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """``K^-1 [V,3,3]``, ``R_c2w [V,3,3]``, ``t_c2w [V,3]`` in float32, inverted in float64.
 
     ``viewmats`` are read as affine world-to-camera transforms ``[A | t]`` (their bottom row is ignored, as the
     rasterizer and gsplat ignore it): ``R_c2w = A^-1``, ``t_c2w = -A^-1 t``.
-    Raises ValueError naming the argument when a matrix is not finite or singular. ``checks``: more
-    ``check_device_values`` pairs of the caller, reported first; all are read back in one host sync.
+    Raises ValueError naming the argument when a matrix is not finite or singular (one host sync on CUDA).
     """
+    frames, checks = _camera_frames(Ks, viewmats)
+    check_device_values(checks)
+    return frames
+
+
+def _camera_frames(Ks, viewmats):
+    """:func:`camera_frames` unchecked: ``((k_inv, rot, trans), checks)``, the ``check_device_values`` pairs that
+    must hold before the frames are used, so a caller can read them with its own host values."""
     k64, w64 = Ks.double(), viewmats.double()
     k_inv, k_det = _inverse_3x3(k64)
     rot, w_det = _inverse_3x3(w64[:, :3, :3])
-    check_device_values([
-        *checks,
+    checks = [
         finite_check("Ks", Ks),
         finite_check("viewmats", viewmats),
         ((k_det.abs() >= 1e-12).all(), lambda: f"Ks: expected invertible intrinsics, got determinant(s) {k_det.tolist()}"),
         ((w_det.abs() >= 1e-12).all(), lambda: "viewmats: expected invertible world-to-camera matrices, got "
                                                f"determinant(s) of the rotation block {w_det.tolist()}"),
-    ])
+    ]
     trans = -(rot @ w64[:, :3, 3:]).squeeze(-1)
-    return k_inv.float().contiguous(), rot.float().contiguous(), trans.float().contiguous()
+    return (k_inv.float().contiguous(), rot.float().contiguous(), trans.float().contiguous()), checks
 
 
 def _check_inputs(depth, mask, Ks, viewmats, kappa_rel, kappa_abs, near_min):
@@ -147,14 +153,15 @@ def lift_segments(
 
     device = depth.device
     depth, mask = depth.contiguous(), mask.contiguous()
-    k_inv, rot, trans = camera_frames(Ks, viewmats, checks=[finite_check("depth", depth)])
     n = depth.numel()
     flags = torch.zeros(max(n, 1), dtype=torch.int32, device=device)
     slots = torch.zeros_like(flags)
-    with stream_scope(device):
+    with stream_scope(device):  # flags only read depth and mask (a NaN depth flags nothing), so they may go first
         k.lift_flag_launch(wp_view(depth), wp_view(mask), near_min, wp_view(flags))
         k.lift_scan(wp_view(flags), wp_view(slots))
-    count = int((slots[-1] + flags[-1]).item())  # exclusive scan + last flag, one host read
+    (k_inv, rot, trans), checks = _camera_frames(Ks, viewmats)
+    # The value checks and the count (exclusive scan + last flag) in one host read.
+    count = check_device_values([finite_check("depth", depth), *checks], read=slots[-1] + flags[-1])
     out = _empty_outputs(count, device)
     if count:
         with stream_scope(device):

@@ -106,14 +106,16 @@ def test_counting_sees_warp_launches_and_readbacks_and_restores_warp():
         y[i] = 2.0 * x[i]
 
     x, y = wp.ones(64, dtype=wp.float32, device="cpu"), wp.zeros(64, dtype=wp.float32, device="cpu")
-    launch, numpy = wp.launch, wp.array.numpy
+    launch, numpy, tolist = wp.launch, wp.array.numpy, torch.Tensor.tolist
     counter = mod.Counter(CARD)
     with mod.counting(counter), counter.at("k"):
         wp.launch(_double, dim=64, inputs=[x], outputs=[y], device="cpu")
         assert float(y.numpy()[3]) == 2.0
-    assert counter.warp["k"] == 1 and counter.syncs["k"] == 1
+        assert torch.arange(3).tolist() == [0, 1, 2]  # a host read that dispatches no operator
+    assert counter.warp["k"] == 1 and counter.syncs["k"] == 2
+    assert dict(counter.sync_names["k"]) == {"wp.array.numpy": 1, "tolist": 1}
     assert counter.cost["k"]["warp_bytes"] == 2 * 64 * 4
-    assert wp.launch is launch and wp.array.numpy is numpy
+    assert wp.launch is launch and wp.array.numpy is numpy and torch.Tensor.tolist is tolist
 
 
 def test_card_for_device_names_what_it_needs():

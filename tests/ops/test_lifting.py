@@ -135,3 +135,14 @@ def test_bad_input():
     if torch.cuda.is_available():
         with pytest.raises(ValueError, match="device"):
             lift_segments(depth.cuda(), mask, Ks, viewmats)
+
+
+def test_one_host_read_for_the_checks_and_the_count():
+    """The value checks (depth, Ks, viewmats) and the segment count come back in one host read (a sync on CUDA)."""
+    from focusgs_warp.bench.roofline import Counter, counting
+
+    depth, mask, Ks, viewmats = inputs()
+    with Counter() as counter, counting(counter):
+        seg = lift_segments(depth, mask, Ks, viewmats)
+    assert seg.count == int(((depth > 0.1) & mask).sum()) > 0  # near_min 0.1; lifts what the flags say
+    assert sum(counter.syncs.values()) == 1, dict(counter.sync_names)
