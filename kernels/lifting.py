@@ -4,6 +4,10 @@
 Pure Warp; the torch boundary is ``focusgs_warp.ops.lifting`` / ``focusgs_warp.ops.sampling``. Nothing here is
 differentiated (index compaction, binary search), so the module is compiled without adjoints.
 
+Sampling: :func:`lift_sample` inverts the segments' CDF for each query (the ``cdf`` draw); :func:`lift_race`
+makes each segment's Poisson-race candidates from hashes of (seed, view, pixel, index) (the ``race`` draw, whose
+selection is a ``torch.topk`` in ``focusgs_warp.ops.sampling``).
+
 Compaction is count + exclusive scan + scatter: :func:`lift_flag` marks lifted pixels, ``wp.utils.array_scan``
 turns the flags into output slots, :func:`lift_segments` writes each lifted pixel to its slot. Slots follow
 the row-major order of (view, row, column), so the output order is deterministic on every device.
@@ -138,6 +142,51 @@ def lift_sample(
     t[q] = tq
 
 
+@wp.func
+def lift_race_uniform(base: wp.uint32, j: int) -> float:
+    """The ``j``-th float32 uniform in [0, 1) of the stream ``base``: a hash of (base, j), not a chain, so it does
+    not depend on how many were drawn before (``rand_init`` hashes its offset, a bijection of uint32)."""
+    state = wp.rand_init(wp.int32(base), j)
+    return wp.randf(state)
+
+
+@wp.kernel
+def lift_race(
+    keys: wp.array[wp.int64],
+    rates: wp.array[wp.float64],
+    slots: wp.array[wp.int32],
+    counts: wp.array[wp.int32],
+    seed: int,
+    # outputs
+    times: wp.array[wp.float64],
+    u_position: wp.array[wp.float32],
+    segment: wp.array[wp.int32],
+    last: wp.array[wp.int8],
+):
+    """Segment s: the first ``counts[s]`` arrivals of a Poisson process of rate ``rates[s]``, keyed by
+    ``(seed, keys[s])`` alone, so a segment's arrivals do not depend on the other segments.
+
+    Candidate ``slots[s] + k``: arrival time ``sum_{i<=k} E_i / rate`` (E_i = -log(1 - u), Exp(1)), a uniform
+    position ``t`` on the segment, the segment index, and whether it is the segment's last candidate.
+    """
+    s = wp.tid()
+    key = keys[s]
+    base = wp.rand_init(wp.int32(wp.rand_init(seed, wp.int32(key >> wp.int64(31)))),
+                        wp.int32(key & wp.int64(2147483647)))
+    g = wp.float64(0.0)
+    n = counts[s]
+    for k in range(n):
+        u = lift_race_uniform(base, 2 * k)
+        g = g - wp.log(wp.float64(1.0) - wp.float64(u))
+        c = slots[s] + k
+        times[c] = g / rates[s]
+        u_position[c] = lift_race_uniform(base, 2 * k + 1)
+        segment[c] = s
+        last[c] = wp.int8(0)
+        if k == n - 1:
+            last[c] = wp.int8(1)
+
+
 def lift_cameras(k_inv: wp.array, c2w_rot: wp.array, c2w_trans: wp.array) -> LiftCameras:
     """``LiftCameras`` of ``[V]`` mat33, mat33 and vec3 arrays."""
     return fill_struct(LiftCameras, k_inv=k_inv, c2w_rot=c2w_rot, c2w_trans=c2w_trans)
@@ -177,3 +226,10 @@ def lift_sample_launch(cdf, p0, p1, u_segment, u_position, positions, segment_in
     if u_segment.shape[0]:
         wp.launch(lift_sample, dim=u_segment.shape[0], inputs=[cdf, p0, p1, u_segment, u_position],
                   outputs=[positions, segment_index, t], device=cdf.device)
+
+
+def lift_race_launch(keys, rates, slots, counts, seed: int, times, u_position, segment, last) -> None:
+    """Launch :func:`lift_race` with one thread per segment."""
+    if keys.shape[0]:
+        wp.launch(lift_race, dim=keys.shape[0], inputs=[keys, rates, slots, counts, int(seed)],
+                  outputs=[times, u_position, segment, last], device=keys.device)

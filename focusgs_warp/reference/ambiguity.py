@@ -81,3 +81,37 @@ def sample_queries_reference(p0: torch.Tensor, p1: torch.Tensor, u_segment: torc
     idx = torch.searchsorted(cdf, u_segment.double() * cdf[-1], right=True).clamp_max(len(cdf) - 1)
     t = u_position.double()[:, None]
     return p0.double()[idx] + t * (p1.double()[idx] - p0.double()[idx]), idx
+
+
+def _pcg(x: np.ndarray) -> np.ndarray:
+    """Warp's ``rand_pcg`` hash (Jarzynski and Olano 2020) on uint32 arrays."""
+    with np.errstate(over="ignore"):
+        b = (x.astype(np.uint32) * np.uint32(747796405) + np.uint32(2891336453)).astype(np.uint32)
+        c = (((b >> ((b >> np.uint32(28)) + np.uint32(4))) ^ b) * np.uint32(277803737)).astype(np.uint32)
+    return (c >> np.uint32(22)) ^ c
+
+
+def _rand_init(seed, offset) -> np.ndarray:
+    """Warp's ``rand_init(seed, offset)`` = pcg(seed + pcg(offset)), in uint32."""
+    with np.errstate(over="ignore"):
+        return _pcg(np.asarray(seed).astype(np.uint32) + _pcg(np.asarray(offset).astype(np.uint32)))
+
+
+def race_candidates_reference(keys, rates, counts, seed: int) -> dict:
+    """The ``race`` draw's candidates (``kernels.lifting.lift_race``) in numpy: per segment s and k < counts[s], the
+    arrival time ``sum_{i<=k} -log(1 - u_{2i}) / rates[s]`` and the position ``u_{2k+1}``, where ``u_j`` is Warp's
+    ``randf`` of ``rand_init(base_s, j)`` and ``base_s`` hashes (seed, keys[s] >> 31, keys[s] & (2^31 - 1)).
+
+    Returns flat arrays in segment-major order: ``times`` float64, ``t`` float32, ``segment`` int64, ``last`` bool.
+    """
+    keys = np.asarray(keys, dtype=np.int64)
+    base = _rand_init(_rand_init(seed, (keys >> 31).astype(np.uint32)), (keys & 0x7FFFFFFF).astype(np.uint32))
+    out = {"times": [], "t": [], "segment": [], "last": []}
+    for s, (b, rate, n) in enumerate(zip(base, np.asarray(rates, np.float64), np.asarray(counts))):
+        j = np.arange(2 * int(n), dtype=np.uint32)
+        u = (_pcg(_rand_init(b, j)) >> np.uint32(8)).astype(np.float64) / 16777216.0
+        out["times"].append(np.cumsum(-np.log(1.0 - u[0::2])) / rate)
+        out["t"].append(u[1::2].astype(np.float32))
+        out["segment"].append(np.full(int(n), s))
+        out["last"].append(np.arange(int(n)) == int(n) - 1)
+    return {name: np.concatenate(parts) for name, parts in out.items()}

@@ -79,3 +79,26 @@ def test_sample_inverts_the_cdf(device, wdev):
     expect = np.searchsorted(cdf, u_seg * cdf[-1], side="right")
     assert seg.cpu().tolist() == expect.tolist() == [0, 0, 2, 3, 3]  # u * total = 3.0 is not > cdf[2]
     np.testing.assert_allclose(pos.cpu().numpy(), p0[expect] + u_pos[:, None].astype(np.float32), rtol=1e-6)
+
+
+def test_race_candidates_match_the_hash_reference(device, wdev):
+    """lift_race: every candidate's arrival time, position, segment and last flag equal the numpy twin's (the
+    same PCG hashes; times to float64 rounding of log), for keys past 2^31 too."""
+    from focusgs_warp.reference.ambiguity import race_candidates_reference
+
+    keys = np.array([0, 7, 123456, 2**31 + 5, 3 * 2**31 + 1], dtype=np.int64)
+    rates = np.array([1.0, 0.5, 2.0, 1.0, 3.5])
+    counts = np.array([3, 1, 4, 2, 5], dtype=np.int32)
+    slots = (np.cumsum(counts) - counts).astype(np.int32)
+    n = int(counts.sum())
+    times = torch.empty(n, dtype=torch.float64, device=device)
+    t = torch.empty(n, dtype=torch.float32, device=device)
+    seg = torch.empty(n, dtype=torch.int32, device=device)
+    last = torch.empty(n, dtype=torch.int8, device=device)
+    ins = [torch.from_numpy(a).to(device) for a in (keys, rates, slots, counts)]
+    kl.lift_race_launch(*(wp_view(x) for x in ins), 424242, wp_view(times), wp_view(t), wp_view(seg), wp_view(last))
+    ref = race_candidates_reference(keys, rates, counts, 424242)
+    np.testing.assert_allclose(times.cpu().numpy(), ref["times"], rtol=1e-13)
+    assert np.array_equal(t.cpu().numpy(), ref["t"]) and np.array_equal(seg.cpu().numpy(), ref["segment"])
+    assert np.array_equal(last.cpu().numpy().astype(bool), ref["last"])
+    assert len(set(ref["t"].tolist())) == n  # distinct streams: no key, index or seed collapsed
