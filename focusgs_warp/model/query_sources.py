@@ -60,6 +60,14 @@ class QueryWeighting(str, Enum):
     LENGTH = "length"  # uniform over the union of segments (the paper's U(O_3d))
 
 
+class QueryDraw(str, Enum):
+    """How the queries' choices are realised (the ``draw`` of ``ops.sampling.sample_queries``, whose ``DRAWS`` a
+    test keeps equal to these values); both give the same distribution."""
+
+    CDF = "cdf"  # inverse CDF in the segments' order: a small change of the mask moves most queries
+    RACE = "race"  # per-segment Poisson races keyed by (view, pixel): a small change moves few queries
+
+
 @dataclass(frozen=True)
 class AmbiguityConfig:
     """Ambiguity localization and query sampling (paper Sec. "Geometric Ambiguity Localization")."""
@@ -87,6 +95,10 @@ class AmbiguityConfig:
     """How queries are spread over the lifted segments: "pixel" = the same expected number per masked pixel
     (the budget follows the 2D manifold), "length" = uniform over the union of segments (the paper's
     U(O_3d); far pixels get ~d/10 times more). See focusgs_warp.ops.sampling."""
+    query_draw: QueryDraw = QueryDraw.CDF
+    """How the N_q choices are drawn, with the same distribution: "cdf" (inverse CDF over the segments in pixel
+    order) or "race" (each segment's own seeded Poisson race, so queries move little when the mask changes a
+    little, e.g. between precisions or frames). See focusgs_warp.ops.sampling, "Draws"."""
     oracle_top_fraction: float = 0.1
     """Oracle mask: this fraction of highest-error pixels per view."""
     volume_range: tuple[float, float, float, float, float, float] = (-50.0, -50.0, -3.0, 50.0, 50.0, 12.0)
@@ -347,13 +359,13 @@ def sample_anchors(config, recon, sample: Sample, generator) -> Anchors:
                              views.viewmats.float(), **kw)
 
     samples = sample_queries(segments, n_q, generator=generator, fallback=everywhere,
-                             weighting=amb.query_weighting.value)
+                             weighting=amb.query_weighting.value, draw=amb.query_draw.value)
     return Anchors(positions=samples.positions.to(means.dtype), mask=mask,
                    n_segments=0 if samples.used_fallback else segments.count, used_fallback=samples.used_fallback)
 
 
 __all__ = [
-    "AmbiguityConfig", "Anchors", "HEAD_SOURCES", "MASKS", "MaskInputs", "QuerySource", "VOLUME_SOURCES",
+    "AmbiguityConfig", "Anchors", "HEAD_SOURCES", "MASKS", "MaskInputs", "QueryDraw", "QuerySource", "VOLUME_SOURCES",
     "liftable", "liftable_manifold", "manifold_mask", "mask_head", "mask_head_loss", "oracle_error_mask", "oracle_target",
     "query_mask", "random_mask", "rgb_edge_mask", "sample_anchors",
 ]

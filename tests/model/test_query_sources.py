@@ -60,12 +60,14 @@ def test_no_query_lands_beyond_the_clip_depth():
     assert float((dist_raw.min(0).values > 150).float().mean()) > 0.3
 
 
-def test_pixel_weighting_spreads_queries_per_masked_pixel():
+@pytest.mark.parametrize("draw", ["cdf", "race"])
+def test_pixel_weighting_spreads_queries_per_masked_pixel(draw):
     """"pixel": near (4 m) and far (10 m) mask pixels get the same queries per pixel; "length" gives the far
-    ones about (0.1*10+0.5)/(0.1*4+0.5) = 1.67 times more."""
+    ones about (0.1*10+0.5)/(0.1*4+0.5) = 1.67 times more; with either draw."""
     sample = tiny_sample()
     depth = sample.pseudo_depth
     cfg = tiny_config("focusgs")
+    cfg = dataclasses.replace(cfg, ambiguity=dataclasses.replace(cfg.ambiguity, query_draw=draw))
     ratios = {}
     for weighting in ("pixel", "length"):
         c = dataclasses.replace(cfg, ambiguity=dataclasses.replace(cfg.ambiguity, query_weighting=weighting))
@@ -108,6 +110,37 @@ def test_query_weightings_are_the_samplers():
     from focusgs_warp.ops.sampling import WEIGHTINGS
 
     assert {w.value for w in query_sources.QueryWeighting} == set(WEIGHTINGS)
+
+
+def test_query_draw_reaches_the_sampler():
+    """``ambiguity.query_draw`` picks sample_queries' draw: the anchors are the race's own, not the CDF's."""
+    from focusgs_warp.ops import sampling
+
+    sample = tiny_sample()
+    cfg = tiny_config("focusgs")
+    race = dataclasses.replace(cfg, ambiguity=dataclasses.replace(cfg.ambiguity, query_draw="race"))
+    seen = []
+    original = sampling._race
+
+    def spy(*args, **kwargs):
+        seen.append(1)
+        return original(*args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sampling, "_race", spy)
+        _anchors(cfg, sample, sample.pseudo_depth)
+        assert not seen
+        _anchors(race, sample, sample.pseudo_depth)  # the model's forward and sample_anchors both draw
+        assert seen
+
+
+def test_query_draws_are_the_samplers():
+    """The config's closed set of draws is the one ``ops.sampling.sample_queries`` accepts; a bad one is named."""
+    from focusgs_warp.ops.sampling import DRAWS
+
+    assert {d.value for d in query_sources.QueryDraw} == set(DRAWS)
+    with pytest.raises(ValueError, match=r"query_draw: expected one of \['cdf', 'race'\]"):
+        AmbiguityConfig(query_draw="poisson")
 
 
 def test_fill_depth_holes_keeps_valid_pixels_and_fills_from_the_neighbourhood():
