@@ -95,10 +95,10 @@ class AmbiguityConfig:
     """How queries are spread over the lifted segments: "pixel" = the same expected number per masked pixel
     (the budget follows the 2D manifold), "length" = uniform over the union of segments (the paper's
     U(O_3d); far pixels get ~d/10 times more). See focusgs_warp.ops.sampling."""
-    query_draw: QueryDraw = QueryDraw.CDF
-    """How the N_q choices are drawn, with the same distribution: "cdf" (inverse CDF over the segments in pixel
-    order) or "race" (each segment's own seeded Poisson race, so queries move little when the mask changes a
-    little, e.g. between precisions or frames). See focusgs_warp.ops.sampling, "Draws"."""
+    query_draw: QueryDraw = QueryDraw.RACE
+    """How the N_q choices are drawn, with the same distribution: "race" (each segment's own seeded Poisson race,
+    so queries move little when the mask changes a little, e.g. between precisions or frames) or "cdf" (inverse CDF
+    over the segments in pixel order; the default before 2026-12-21). See focusgs_warp.ops.sampling, "Draws"."""
     oracle_top_fraction: float = 0.1
     """Oracle mask: this fraction of highest-error pixels per view."""
     volume_range: tuple[float, float, float, float, float, float] = (-50.0, -50.0, -3.0, 50.0, 50.0, 12.0)

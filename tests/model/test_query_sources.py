@@ -113,12 +113,13 @@ def test_query_weightings_are_the_samplers():
 
 
 def test_query_draw_reaches_the_sampler():
-    """``ambiguity.query_draw`` picks sample_queries' draw: the anchors are the race's own, not the CDF's."""
+    """``ambiguity.query_draw`` picks sample_queries' draw (the race by default, the CDF when asked)."""
     from focusgs_warp.ops import sampling
 
     sample = tiny_sample()
-    cfg = tiny_config("focusgs")
-    race = dataclasses.replace(cfg, ambiguity=dataclasses.replace(cfg.ambiguity, query_draw="race"))
+    race = tiny_config("focusgs")
+    assert race.ambiguity.query_draw.value == "race"
+    cfg = dataclasses.replace(race, ambiguity=dataclasses.replace(race.ambiguity, query_draw="cdf"))
     seen = []
     original = sampling._race
 
