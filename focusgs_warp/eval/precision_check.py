@@ -1,10 +1,11 @@
 """How far a model's bf16 renders are from its fp32 ones (issue 13's bar: >= 40 dB PSNR on a trained checkpoint).
 
-The completion's N_q anchors are a random draw from the 2D mask, and that draw is discontinuous in the mask: one
-pixel more or less in it (bf16 depth moving a gradient across ``tau_g``) shifts the segment index of many draws,
-and neighbouring segments in (view, row, column) order often lie on opposite sides of a depth edge. So a bf16
-reconstruction that samples its own anchors differs from the fp32 one by a different draw as much as by
-precision. :func:`bf16_agreement` therefore reports, per target view:
+The completion's N_q anchors are a random draw from the 2D mask. With ``ambiguity.query_draw: cdf`` that draw is
+discontinuous in the mask: one pixel more or less in it (bf16 depth moving a gradient across ``tau_g``) shifts the
+segment index of many draws, and neighbouring segments in (view, row, column) order often lie on opposite sides of
+a depth edge, so a bf16 reconstruction that samples its own anchors differs from the fp32 one by a different draw
+as much as by precision. The ``race`` draw (the default) moves only the changed pixels' queries. Either way
+:func:`bf16_agreement` reports, per target view:
 
 - ``same_anchors``: bf16 with the fp32 reconstruction's anchors (``FocusGS.forward(anchors=...)``): the precision
   alone, which is what the 40 dB bar is about;
