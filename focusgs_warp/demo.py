@@ -26,7 +26,7 @@ from focusgs_warp.eval.compare import save_compare
 from focusgs_warp.eval.evaluate import evaluate_sample
 from focusgs_warp.io import Cameras, export_gaussians, export_ply, validate_stage
 from focusgs_warp.io.usd_sky import sky_texture_path
-from focusgs_warp.precision import autocast, check_precision, configure
+from focusgs_warp.precision import AUTO, autocast, configure, resolve_precision
 from focusgs_warp.restore import default_device, model_from_checkpoint
 
 ASSET = os.path.join(os.path.dirname(__file__), "assets", "demo.pt")
@@ -37,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     parser.add_argument("--checkpoint", default=ASSET, help="checkpoint (default: the shipped demo checkpoint)")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
-    parser.add_argument("--precision", default="fp32", help="fp32 or bf16 (bfloat16 autocast of the networks)")
+    parser.add_argument("--precision", default=AUTO, help="fp32, bf16 (bfloat16 autocast of the networks) or auto "
+                        "(default: bf16 on CUDA, fp32 on CPU)")
     parser.add_argument("--seed", type=int, default=SCENE_SEED, help="scene seed (default 101, unseen in training)")
 
 
@@ -53,8 +54,9 @@ def build_sample(out: str, seed: int, resolution, device):
 def main(args) -> int:
     if not os.path.isfile(args.checkpoint):
         raise SystemExit(f"--checkpoint: file not found: {args.checkpoint}")
-    configure(check_precision(args.precision, name="--precision"))
     device = torch.device(args.device) if args.device else default_device()
+    precision = resolve_precision(args.precision, device, name="--precision")
+    configure(precision)
     start = time.perf_counter()
     model, cfg, ckpt = model_from_checkpoint(args.checkpoint, device=device)
     height, width = _trained_resolution(ckpt)
@@ -63,8 +65,8 @@ def main(args) -> int:
     scene, sample = build_sample(args.out, args.seed, (height, width), device)
     sample = sample.to(device)
     print(f"[2/4] reconstructing with {os.path.basename(args.checkpoint)} ({cfg.row}, step {ckpt.get('step')}) ...")
-    row = evaluate_sample(model, sample, precision=args.precision)
-    with torch.no_grad(), autocast(device, args.precision):
+    row = evaluate_sample(model, sample, precision=precision.value)
+    with torch.no_grad(), autocast(device, precision):
         recon = model(sample)
     with torch.no_grad():
         novel = [i for i, n in enumerate(sample.novel) if n]

@@ -31,6 +31,23 @@ def check_precision(precision: Precision | str, *, name: str = "precision") -> P
         raise ValueError(f"{name}: expected one of {[p.value for p in Precision]}, got {precision!r}") from None
 
 
+AUTO = "auto"
+"""Command-line precision that resolves per device (:func:`resolve_precision`): bf16 on CUDA, fp32 elsewhere."""
+
+
+def resolve_precision(precision: Precision | str, device: torch.device | str, *, name: str = "precision") -> Precision:
+    """``precision``, with ``"auto"`` resolved for ``device``: bf16 on CUDA (the default of eval and demo there: a
+    trained gpu-scale FocusGS renders 43.9 to 47.9 dB from fp32 on an H200, the demo checkpoint 53.8 dB or more on
+    CPU), fp32 on CPU, where bf16 autocast is slower than float32."""
+    if precision == AUTO:
+        return Precision.BF16 if torch.device(device).type == "cuda" else Precision.FP32
+    try:
+        return Precision(precision)
+    except ValueError:
+        names = [p.value for p in Precision]
+        raise ValueError(f"{name}: expected {AUTO!r} or one of {names}, got {precision!r}") from None
+
+
 def configure(precision: Precision | str) -> None:
     """Process-wide matmul settings for ``precision``: TF32 on with bf16, off with fp32."""
     tf32 = check_precision(precision) is Precision.BF16
@@ -45,4 +62,4 @@ def autocast(device: torch.device | str, precision: Precision | str):
     return torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16)
 
 
-__all__ = ["Precision", "autocast", "check_precision", "configure"]
+__all__ = ["AUTO", "Precision", "autocast", "check_precision", "configure", "resolve_precision"]

@@ -55,7 +55,7 @@ def main(argv=None) -> int:
         for row in rows:
             out = os.path.join(tmp, f"{row}.json")
             subprocess.run([sys.executable, "-m", "focusgs_warp.cli", "eval", "--checkpoint", steps[row][step],
-                            "--device", args.device, "--out", out], cwd=ROOT, check=True)
+                            "--device", args.device, "--precision", "fp32", "--out", out], cwd=ROOT, check=True)
             with open(out) as f:
                 result["rows"][row] = json.load(f)
     write_json(args.out, result, indent=1)

@@ -86,8 +86,9 @@ def main() -> int:
     from focusgs_warp.train.checkpoint import latest_checkpoint
 
     ckpt = latest_checkpoint(os.path.join(run_dir, "checkpoints"))
-    run(py + ["eval", "--checkpoint", ckpt, "--device", a.device, "--out", os.path.join(a.work, f"{a.row}_eval.json")],
-        log)
+    # fp32, as the GPU rows so far were scored (eval's own default is bf16 on CUDA)
+    run(py + ["eval", "--checkpoint", ckpt, "--device", a.device, "--precision", "fp32",
+              "--out", os.path.join(a.work, f"{a.row}_eval.json")], log)
 
     summary = {"row": a.row, "train_exit": rc, "train_seconds": train_s, "checkpoint": os.path.basename(ckpt),
                "overrides": a.overrides}

@@ -29,12 +29,14 @@ def test_build_train_resume_eval_render_export(tmp_path):
     assert main(["eval", "--checkpoint", ckpt, "--warmup", "0"]) == 0
     result = json.load(open(os.path.join(out, "checkpoints", "eval.json")))
     assert result["samples"] == 1 and result["counts"]["completion"] == 100
+    assert result["precision"] == "fp32"  # the default "auto" on CPU
     assert result["novel"]["psnr"] is not None and result["all"]["pcc"] is not None
     assert result["all"]["lpips"] is None and "unavailable" in result["lpips_note"]
     assert result["input"]["psnr"] is not None and result["regions"]["psnr_out"] is not None
     assert main(["eval", "--checkpoint", ckpt, "--warmup", "0", "--data", data, "--data-kind", "synthetic",
-                 "--split", "train", "--out", str(tmp_path / "train_eval.json")]) == 0
-    assert json.load(open(tmp_path / "train_eval.json"))["samples"] == 1
+                 "--split", "train", "--precision", "bf16", "--out", str(tmp_path / "train_eval.json")]) == 0
+    train_eval = json.load(open(tmp_path / "train_eval.json"))
+    assert train_eval["samples"] == 1 and train_eval["precision"] == "bf16"
     assert main(["render", "--checkpoint", ckpt, "--out", str(tmp_path / "render")]) == 0
     pngs = [f for f in os.listdir(tmp_path / "render") if f.endswith(".png")]
     assert len(pngs) == 12 and os.path.isfile(tmp_path / "render" / "views.gif")

@@ -13,7 +13,7 @@ from focusgs_warp.data.registry import DataKind, at_root, open_dataset
 from focusgs_warp.errors import UserError
 from focusgs_warp.eval.evaluate import evaluate
 from focusgs_warp.eval.metrics import LpipsMetric
-from focusgs_warp.precision import check_precision, configure
+from focusgs_warp.precision import AUTO, configure, resolve_precision
 from focusgs_warp.report import write_json, write_text
 from focusgs_warp.restore import default_device, model_from_checkpoint
 
@@ -28,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "online kind on a `focusgs data build` folder)")
     parser.add_argument("--limit", type=count(1), default=None, help="evaluate only the first N samples")
     parser.add_argument("--warmup", type=count(0), default=2, help="samples left out of the latency medians")
-    parser.add_argument("--precision", default="fp32", help="fp32 or bf16 (bfloat16 autocast of the networks)")
+    parser.add_argument("--precision", default=AUTO, help="fp32, bf16 (bfloat16 autocast of the networks) or auto "
+                        "(default: bf16 on CUDA, fp32 on CPU)")
     parser.add_argument("--vgg-weights", default=None, help="local VGG16 weights for LPIPS")
     parser.add_argument("--out", default=None, help="JSON path (default: next to the checkpoint); .md beside it")
 
@@ -39,8 +40,9 @@ def lpips_or_none(vgg_weights):
 
 
 def main(args) -> int:
-    configure(check_precision(args.precision, name="--precision"))
     device = torch.device(args.device) if args.device else default_device()
+    precision = resolve_precision(args.precision, device, name="--precision")
+    configure(precision)
     model, cfg, _ = model_from_checkpoint(args.checkpoint, device=device)
     data = at_root(cfg.data, args.data) if args.data else cfg.data
     if args.data_kind is not None:
@@ -53,7 +55,7 @@ def main(args) -> int:
     if lpips_fn is not None:
         lpips_fn = lpips_fn.to(device)
     result = evaluate(model, (dataset[i] for i in range(n)), device=device, warmup=args.warmup,
-                      lpips_fn=lpips_fn, lpips_note=note, precision=args.precision)
+                      lpips_fn=lpips_fn, lpips_note=note, precision=precision.value)
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.checkpoint)), "eval.json")
     table = result.markdown(title=f"{cfg.row} ({os.path.basename(args.checkpoint)})")
     print(table, flush=True)  # first: a failed write below must not lose the computed metrics

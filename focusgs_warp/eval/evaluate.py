@@ -45,7 +45,7 @@ from focusgs_warp.eval.masks import mask_scores
 from focusgs_warp.model.decoder import render
 from focusgs_warp.model.gaussians import Gaussians
 from focusgs_warp.model.query_sources import VOLUME_SOURCES, liftable_manifold, oracle_target
-from focusgs_warp.precision import autocast
+from focusgs_warp.precision import autocast, check_precision
 from focusgs_warp.report import device_name
 
 
@@ -60,6 +60,8 @@ class EvalResult:
     counts: dict[str, float]
     latency_ms: dict[str, float]
     device: str
+    precision: str = "fp32"
+    """The networks' precision the renders were made in ("fp32" | "bf16", focusgs_warp.precision)."""
     lpips_note: str = ""
     mask: dict[str, float | None] | None = None
     """Mean recall / precision / IoU / fraction of the query mask against the oracle error mask, or None."""
@@ -76,7 +78,7 @@ class EvalResult:
         def f(v, nd=3):
             return "n/a" if v is None else f"{v:.{nd}f}"
 
-        lines = [f"### {title}" if title else "", f"{self.samples} samples on {self.device}", "",
+        lines = [f"### {title}" if title else "", f"{self.samples} samples on {self.device}, {self.precision}", "",
                  "| views | PSNR | SSIM | LPIPS | PCC |", "|---|---|---|---|---|"]
         for name in ("all", "novel", "input"):
             m = getattr(self, name)
@@ -251,6 +253,7 @@ def evaluate(model, samples, *, device, warmup: int = 2, lpips_fn=None, lpips_no
         counts={k: statistics.fmean(r["counts"][k] for r in rows) for k in rows[0]["counts"]},
         latency_ms={k: statistics.median(r["latency_ms"][k] for r in timed) for k in timed[0]["latency_ms"]},
         device=device_name(device),
+        precision=check_precision(precision).value,
         lpips_note=lpips_note,
         mask=_mean_of(rows, "mask"),
         regions=_mean_of(rows, "regions"),

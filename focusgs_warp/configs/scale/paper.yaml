@@ -21,7 +21,7 @@ trainer:
   preview_every: 1000
   # bfloat16 autocast of the networks: on an H200 the fp32 pixel branch took 880-940 ms and 36 GB (bf16: 53-57 ms,
   # 4.6 GB), and a gpu-scale FocusGS rendered within 43.9-47.9 dB of its fp32 renders (the 40 dB bar; 2026-12-15,
-  # docs/results/gpu_h200.md). Evaluation stays fp32 unless --precision says otherwise.
+  # docs/results/gpu_h200.md). `focusgs eval` / `demo` run bf16 on CUDA and fp32 on CPU unless --precision says.
   precision: bf16
 data:
   root: data/synthetic_224x400
