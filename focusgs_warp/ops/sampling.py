@@ -9,10 +9,11 @@ Exactly ``n_queries`` points on the union of segments, treated as a disjoint uni
 
 Draws (``draw``), two realisations of the same distribution (N_q independent choices with those probabilities):
 
-- ``"cdf"`` (default): a float64 CDF of the weights in the segments' (view, row, column) order (``torch.cumsum``,
-  O(S)), then one Warp thread per query doing a binary search (O(N_q log S)) for its uniform. A segment more or
-  less early in the order shifts the CDF under every later query, and neighbours in that order often lie across a
-  depth edge (the mask is made of depth edges), so a small change of the mask moves most queries, by metres.
+- ``"cdf"`` (this function's default; the model's ``ambiguity.query_draw`` defaults to ``"race"``): a float64
+  CDF of the weights in the segments' (view, row, column) order (``torch.cumsum``, O(S)), then one Warp thread per
+  query doing a binary search (O(N_q log S)) for its uniform. A segment more or less early in the order shifts the
+  CDF under every later query, and neighbours in that order often lie across a depth edge (the mask is made of
+  depth edges), so a small change of the mask moves most queries, by metres.
 - ``"race"``: every segment runs a Poisson process of rate = its weight, seeded by its own (view, pixel) and the
   draw's seed (one Warp thread per segment, a few candidates each, :data:`RACE_MARGIN`); the N_q earliest
   arrivals over all segments are the queries (``torch.topk``), with uniform positions of their own. The labels of
