@@ -35,6 +35,7 @@ def test_stream_scope_on_cuda_wraps_each_torch_stream_once_and_runs_on_it():
     mask = torch.rand(2, 64, 96, device="cuda") > 0.97
     expected = dilate_mask(mask, kernel_size=5)
     side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())  # mask and expected were made on the default stream
     with torch.cuda.stream(side):
         first = runtime._warp_stream(torch.device("cuda"))
         assert first.cuda_stream == side.cuda_stream
