@@ -26,7 +26,7 @@ from focusgs_warp.eval.compare import save_compare
 from focusgs_warp.eval.evaluate import evaluate_sample
 from focusgs_warp.io import Cameras, export_gaussians, export_ply, validate_stage
 from focusgs_warp.io.usd_sky import sky_texture_path
-from focusgs_warp.precision import AUTO, autocast, configure, resolve_precision
+from focusgs_warp.precision import add_precision_argument, autocast, configure, resolve_precision
 from focusgs_warp.restore import default_device, model_from_checkpoint
 
 ASSET = os.path.join(os.path.dirname(__file__), "assets", "demo.pt")
@@ -37,8 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     parser.add_argument("--checkpoint", default=ASSET, help="checkpoint (default: the shipped demo checkpoint)")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
-    parser.add_argument("--precision", default=AUTO, help="fp32, bf16 (bfloat16 autocast of the networks) or auto "
-                        "(default: bf16 on CUDA, fp32 on CPU)")
+    add_precision_argument(parser)
     parser.add_argument("--seed", type=int, default=SCENE_SEED, help="scene seed (default 101, unseen in training)")
 
 

@@ -48,6 +48,12 @@ def resolve_precision(precision: Precision | str, device: torch.device | str, *,
         raise ValueError(f"{name}: expected {AUTO!r} or one of {names}, got {precision!r}") from None
 
 
+def add_precision_argument(parser) -> None:
+    """The ``--precision`` option of the commands that run a trained model (eval, demo), default ``"auto"``."""
+    parser.add_argument("--precision", default=AUTO, help="fp32, bf16 (bfloat16 autocast of the networks) or auto "
+                        "(default: bf16 on CUDA, fp32 on CPU)")
+
+
 def configure(precision: Precision | str) -> None:
     """Process-wide matmul settings for ``precision``: TF32 on with bf16, off with fp32."""
     tf32 = check_precision(precision) is Precision.BF16
@@ -62,4 +68,5 @@ def autocast(device: torch.device | str, precision: Precision | str):
     return torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16)
 
 
-__all__ = ["AUTO", "Precision", "autocast", "check_precision", "configure", "resolve_precision"]
+__all__ = ["AUTO", "Precision", "add_precision_argument", "autocast", "check_precision", "configure",
+           "resolve_precision"]

@@ -182,9 +182,7 @@ def lift_race(
         times[c] = g / rates[s]
         u_position[c] = lift_race_uniform(base, 2 * k + 1)
         segment[c] = s
-        last[c] = wp.int8(0)
-        if k == n - 1:
-            last[c] = wp.int8(1)
+        last[c] = wp.where(k == n - 1, wp.int8(1), wp.int8(0))
 
 
 def lift_cameras(k_inv: wp.array, c2w_rot: wp.array, c2w_trans: wp.array) -> LiftCameras:

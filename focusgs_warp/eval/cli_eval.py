@@ -13,7 +13,7 @@ from focusgs_warp.data.registry import DataKind, at_root, open_dataset
 from focusgs_warp.errors import UserError
 from focusgs_warp.eval.evaluate import evaluate
 from focusgs_warp.eval.metrics import LpipsMetric
-from focusgs_warp.precision import AUTO, configure, resolve_precision
+from focusgs_warp.precision import add_precision_argument, configure, resolve_precision
 from focusgs_warp.report import write_json, write_text
 from focusgs_warp.restore import default_device, model_from_checkpoint
 
@@ -28,8 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "online kind on a `focusgs data build` folder)")
     parser.add_argument("--limit", type=count(1), default=None, help="evaluate only the first N samples")
     parser.add_argument("--warmup", type=count(0), default=2, help="samples left out of the latency medians")
-    parser.add_argument("--precision", default=AUTO, help="fp32, bf16 (bfloat16 autocast of the networks) or auto "
-                        "(default: bf16 on CUDA, fp32 on CPU)")
+    add_precision_argument(parser)
     parser.add_argument("--vgg-weights", default=None, help="local VGG16 weights for LPIPS")
     parser.add_argument("--out", default=None, help="JSON path (default: next to the checkpoint); .md beside it")
 

@@ -196,7 +196,8 @@ def _race(source: RaySegments, n_queries: int, weighting: str, seed: int, used_f
     if weighting == "pixel":  # the same count for every segment, known here
         checks.append((torch.isfinite(lengths).all(), "segments: every length must be finite"))
         rates = torch.ones_like(lengths)
-        per_segment = math.ceil(n_queries / S + RACE_MARGIN * (math.sqrt(n_queries / S) + 1.0))  # race_counts
+        # a CPU tensor read through numpy: never a device read
+        per_segment = int(race_counts(torch.tensor([n_queries / S], dtype=torch.float64)).numpy()[0])
         counts, n_candidates = torch.full((S,), per_segment, dtype=torch.int64, device=device), S * per_segment
     else:
         rates = lengths
