@@ -20,6 +20,18 @@ def count(minimum: int):
     return parse
 
 
+def counts(minimum: int):
+    """A comma-separated list of ints >= ``minimum`` (e.g. thread counts '1,2'), in order, without repeats."""
+    one = count(minimum)
+
+    def parse(text: str) -> list[int]:
+        values = [one(v.strip()) for v in text.split(",") if v.strip()]
+        if not values:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list of ints >= {minimum}, got {text!r}")
+        return list(dict.fromkeys(values))
+    return parse
+
+
 def size_hw(text: str) -> tuple[int, int]:
     """'224x400' -> (224, 400); H and W at least 16 pixels."""
     try:
@@ -57,4 +69,4 @@ def letters(choices: str):
     return parse
 
 
-__all__ = ["count", "letters", "names_in", "rows", "size_hw"]
+__all__ = ["count", "counts", "letters", "names_in", "rows", "size_hw"]

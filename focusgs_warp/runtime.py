@@ -7,8 +7,11 @@ device, so CUDA work runs on torch's current stream; a launcher takes its device
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import os
+import threading
+from collections.abc import Callable, Sequence
 
 import torch
 
@@ -73,6 +76,63 @@ def stream_scope(device: torch.device | str):
         return
     with wp.ScopedStream(_warp_stream(device)):
         yield
+
+
+# Warp runs a CPU launch as a serial loop on the calling thread, and its ctypes call releases the GIL, so
+# launches over disjoint parts of the work can run on several threads at once. The first run of each key is
+# serial, so a module is loaded (compiled) by one thread.
+_CPU_POOL: list = []  # [(workers, ThreadPoolExecutor)], made on first use, grown on demand
+_CPU_WARM: set = set()
+_CPU_LOCK = threading.Lock()
+
+
+def cpu_launch_threads() -> int:
+    """How many threads a CPU op splits one Warp launch over: torch's intra-op thread count
+    (``OMP_NUM_THREADS`` or ``torch.set_num_threads``), so one setting governs torch and Warp on the CPU."""
+    return max(1, torch.get_num_threads())
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None):
+    """``torch.set_num_threads(threads)`` inside the block, restored after (None: unchanged)."""
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def run_cpu_parts(key, parts: Sequence[Callable[[], None]]) -> None:
+    """Run ``parts`` (CPU Warp launches that write disjoint outputs) on up to :func:`cpu_launch_threads` threads,
+    the first in the calling thread; returns when all are done and re-raises the first error. The first call
+    for a ``key`` (e.g. the kernel and its dtype) runs them one after another."""
+    if len(parts) <= 1 or key not in _CPU_WARM:
+        for part in parts:
+            part()
+        _CPU_WARM.add(key)
+        return
+    with _CPU_LOCK:
+        if not _CPU_POOL or _CPU_POOL[0][0] < len(parts) - 1:
+            if _CPU_POOL:
+                _CPU_POOL.pop()[1].shutdown(wait=False)  # its running parts finish; new ones go to the new pool
+            workers = len(parts) - 1
+            pool = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="focusgs-cpu")
+            _CPU_POOL.append((workers, pool))
+        futures = [_CPU_POOL[0][1].submit(part) for part in parts[1:]]
+    error = None
+    try:
+        parts[0]()
+    except BaseException as e:  # still wait for the others: they write into the caller's buffers
+        error = e
+    for f in futures:
+        try:
+            f.result()
+        except BaseException as e:
+            error = error or e
+    if error is not None:
+        raise error
 
 
 def wp_view(tensor: torch.Tensor, dtype=None):

@@ -47,15 +47,19 @@ def test_bench_raster_writes_json(tmp_path, capsys):
     each with its forward stage times; the box test makes more intersections on the same scene."""
     out = str(tmp_path / "raster.json")
     assert main(["bench", "raster", "--device", "cpu", "--cases", "a", "--cpu-scale", "4000", "--repeats", "1",
-                 "--tile-test", "ellipse,box", "--out", out]) == 0
+                 "--tile-test", "ellipse,box", "--cpu-threads", "1,2", "--out", out]) == 0
     result = json.load(open(out))
     rows = result["rows"]
-    assert result["tile_tests"] == ["ellipse", "box"] and [r["tile_test"] for r in rows] == ["ellipse", "box"]
+    assert result["tile_tests"] == ["ellipse", "box"]
+    assert [(r["tile_test"], r["cpu_threads"]) for r in rows] == [("ellipse", 1), ("ellipse", 2), ("box", 1),
+                                                                  ("box", 2)]
+    assert rows[0]["intersections"] == rows[1]["intersections"]  # same scene at either thread count
+    rows = rows[::2]
     assert all(r["case"] == "a" and r["fwd_ms"] > 0 and r["scaled_down_by"] == 4000 for r in rows)
     assert all(r[f"{s}_ms"] > 0 for r in rows for s in ("project", "bin", "composite"))
     assert rows[1]["intersections"] > rows[0]["intersections"] > 0  # the tile test reaches rasterize
     header = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| case |"))
-    assert header.startswith("| case | tile_test |") and "| project_ms | bin_ms | composite_ms | fwd_ms |" in header
+    assert header.startswith("| case | tile_test | cpu_threads |") and "| project_ms | bin_ms | composite_ms | fwd_ms |" in header
 
 
 def test_demo_reconstructs_with_the_shipped_checkpoint(tmp_path):

@@ -11,11 +11,14 @@ backward = ``(rgb.sum() + expected_depth.sum()).backward()`` after an untimed fo
 runs with device synchronisation around each stage, so their sum need not equal fwd_ms (unsynchronised).
 ``--tile-test ellipse,box`` times each case once per tile test (``rasterize(tile_test=...)``) on the same
 scene, one row each; gsplat is timed once per case, after ours, and repeated in each of its rows.
+On CPU, ``--cpu-threads 1,2`` times each case once per thread count (``torch.set_num_threads``, which also sets
+how many threads the compositing kernels are launched from), side by side in one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import statistics
 import time
@@ -27,6 +30,7 @@ from focusgs_warp.bench.timing import StageTimer, synchronize, time_median_ms
 from focusgs_warp.geometry import look_at_viewmat
 from focusgs_warp.ops import TileTest, rasterize
 from focusgs_warp.report import device_name, environment, print_table, write_json
+from focusgs_warp.runtime import torch_threads
 
 _H, _W = paper.RESOLUTION
 CASES = {
@@ -49,6 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=None, help="timed runs per case (default 20 GPU, 3 CPU)")
     parser.add_argument("--tile-test", default=["ellipse"], type=tile_tests,
                         help="comma-separated tile tests to time side by side, e.g. 'ellipse,box' (default: ellipse)")
+    parser.add_argument("--cpu-threads", default=None, type=cli_types.counts(1),
+                        help="CPU only: comma-separated thread counts to time side by side, e.g. '1,2' (default: "
+                             "torch's current count)")
     parser.add_argument("--no-gsplat", action="store_true", help="skip the gsplat comparison")
     parser.add_argument("--out", default="bench_results/raster.json", help="JSON output path")
 
@@ -148,6 +155,9 @@ def main(args) -> int:
     on_gpu = device.type == "cuda"
     repeats = args.repeats or (20 if on_gpu else 3)
     use_gsplat = on_gpu and not args.no_gsplat and _gsplat_available()
+    if on_gpu and args.cpu_threads:
+        raise SystemExit("--cpu-threads: only for --device cpu")
+    thread_counts = [None] if on_gpu else (args.cpu_threads or [torch.get_num_threads()])
     rows = []
     for name in args.cases:
         case = dict(CASES[name])
@@ -155,11 +165,14 @@ def main(args) -> int:
         n = case["n"] // scale
         scene = random_scene(n, case["views"], case["width"], case["height"], device=device)
         case_rows = []
-        for tile_test in args.tile_test:
-            fwd, stages, bwd, n_isect = _time_ours(scene, case["width"], case["height"], device, repeats, tile_test)
-            case_rows.append(dict(case=name, tile_test=tile_test, gaussians=n, views=case["views"],
-                                  size=f"{case['width']}x{case['height']}", scaled_down_by=scale,
-                                  intersections=n_isect, **{f"{s}_ms": stages[s] for s in STAGES},
+        for tile_test, threads in itertools.product(args.tile_test, thread_counts):
+            with torch_threads(threads):
+                fwd, stages, bwd, n_isect = _time_ours(scene, case["width"], case["height"], device, repeats,
+                                                       tile_test)
+            case_rows.append(dict(case=name, tile_test=tile_test, cpu_threads=threads, gaussians=n,
+                                  views=case["views"], size=f"{case['width']}x{case['height']}",
+                                  scaled_down_by=scale, intersections=n_isect,
+                                  **{f"{s}_ms": stages[s] for s in STAGES},
                                   fwd_ms=fwd["median_ms"], bwd_ms=bwd["median_ms"]))
         if use_gsplat:
             gf, gb = _time_gsplat(scene, case["width"], case["height"], device, repeats)
@@ -172,7 +185,7 @@ def main(args) -> int:
             torch.cuda.empty_cache()
     print(f"focusgs bench raster on {device_name(device)}; medians of {repeats} runs; forward stages "
           f"synchronised separately" + ("" if on_gpu else f"; CPU: Gaussian counts divided by {args.cpu_scale}"))
-    cols = ["case", "tile_test", "gaussians", "views", "size", "intersections", *[f"{s}_ms" for s in STAGES],
+    cols = ["case", "tile_test", *([] if on_gpu else ["cpu_threads"]), "gaussians", "views", "size", "intersections", *[f"{s}_ms" for s in STAGES],
             "fwd_ms", "bwd_ms"]
     if use_gsplat:
         cols += ["gsplat_fwd_ms", "gsplat_bwd_ms", "fwd_ratio", "bwd_ratio"]

@@ -3,6 +3,11 @@
 Buffers are torch tensors (torch's caching allocator on CUDA) viewed by Warp with
 :func:`focusgs_warp.runtime.wp_view`. Every launch goes through the kernel's launcher, runs on the Warp
 device of its input tensors and on torch's current CUDA stream.
+
+On CPU, where Warp runs each launch on one thread, the compositing kernels are launched over groups of views
+from :func:`focusgs_warp.runtime.cpu_launch_threads` threads (:func:`image_groups`). A view's images stay in one
+group, in order, so every per-pair cotangent sums in the serial order; the per-Gaussian opacity and colour
+cotangents are summed per group and then added, so they may differ from a one-thread run by float rounding.
 """
 
 from __future__ import annotations
@@ -109,6 +114,7 @@ class Binning:
     n_images: int
     n_gaussians: int
     counts_per_image: torch.Tensor  # int64 [I]
+    image_view: torch.Tensor  # int32 [I]: the view (camera) of each image
     visible: torch.Tensor  # int32 [V * N]: 1 where the pair touches at least one tile of some image
 
 
@@ -153,7 +159,8 @@ def bin_tiles(means2d, conics, opacities, extents, depths, image_view, image_ran
     return Binning(
         tile_start=tile_start, tile_end=tile_end, pair_ids=pair_ids[:n_isect], tile_bits=grid.tile_bits,
         tiles_x=grid.tiles_x, tiles_y=tiles_y, n_images=n_images, n_gaussians=n,
-        counts_per_image=per_pair.sum(1, dtype=torch.int64), visible=(visible > 0).to(torch.int32))
+        counts_per_image=per_pair.sum(1, dtype=torch.int64), image_view=image_view,
+        visible=(visible > 0).to(torch.int32))
 
 
 def _ivec2():
@@ -176,6 +183,32 @@ def _image(rgb, depth, alpha):
     return kc.raster_image(wp_view(rgb, _vec(3, rgb.dtype)), wp_view(depth), wp_view(alpha))
 
 
+def image_groups(b: Binning, device: torch.device) -> list[torch.Tensor]:
+    """The image lists [int32] the compositing kernels are launched over: all images in one list on CUDA (and on
+    one CPU thread); on CPU up to ``cpu_launch_threads()`` lists of whole views (contiguous runs of the sorted
+    view indices), each in ascending image order."""
+    threads = runtime.cpu_launch_threads() if device.type == "cpu" else 1
+    image_view = b.image_view.tolist() if threads > 1 else []  # a CPU tensor here: no device read
+    views = sorted(set(image_view))
+    if len(views) <= 1:
+        return [torch.arange(b.n_images, dtype=torch.int32, device=device)]
+    n_groups = min(threads, len(views))
+    group_of = {v: i * n_groups // len(views) for i, v in enumerate(views)}
+    groups = [[] for _ in range(n_groups)]
+    for image, v in enumerate(image_view):
+        groups[group_of[v]].append(image)
+    return [torch.tensor(g, dtype=torch.int32) for g in groups]
+
+
+def _launch_groups(kernel, dtype: torch.dtype, groups: list[torch.Tensor], launch) -> None:
+    """``launch(group index, wp image list)`` for every group: concurrently on CPU (one group = one launch)."""
+    parts = [lambda i=i, g=g: launch(i, wp_view(g)) for i, g in enumerate(groups)]
+    if len(parts) == 1:
+        parts[0]()
+    else:
+        runtime.run_cpu_parts((kernel, dtype), parts)
+
+
 class Composite(torch.autograd.Function):
     """(means2d, conics, depths, opacities, colors, backgrounds) -> rgb [I*H*W,3], depth, alpha [I*H*W]."""
 
@@ -192,11 +225,12 @@ class Composite(torch.autograd.Function):
         last_ids = torch.empty(pixels, dtype=torch.int32, device=means2d.device)
         tile_last = torch.full_like(b.tile_start, -1)
         v3 = _vec(3, means2d.dtype)
+        args = (_splats(means2d, conics, depths), wp_view(opacities), wp_view(colors, v3), wp_view(backgrounds, v3),
+                _image(rgb, depth, alpha), wp_view(last_ids), wp_view(tile_last))
+        tiles = _tiles(b, width, height)
         with runtime.stream_scope(means2d.device):
-            kc.raster_composite_fwd_launch(
-                _tiles(b, width, height), _splats(means2d, conics, depths), wp_view(opacities),
-                wp_view(colors, v3), wp_view(backgrounds, v3), _image(rgb, depth, alpha), wp_view(last_ids),
-                wp_view(tile_last))
+            _launch_groups("raster_composite_fwd", means2d.dtype, image_groups(b, means2d.device),
+                           lambda _i, images: kc.raster_composite_fwd_launch(tiles, images, *args))
         ctx.save_for_backward(means2d, conics, depths, opacities, colors, backgrounds, alpha, last_ids, tile_last)
         ctx.binning = binning
         ctx.size = (width, height)
@@ -218,12 +252,21 @@ class Composite(torch.autograd.Function):
         adj_opacities = torch.zeros_like(opacities)
         adj_colors = torch.zeros_like(colors)
         v3 = _vec(3, means2d.dtype)
+        groups = image_groups(b, means2d.device)
+        # per group: its own per-Gaussian cotangents (the first group's are the outputs), added after
+        per_gaussian = [(adj_opacities, adj_colors)] + [(torch.zeros_like(opacities), torch.zeros_like(colors))
+                                                        for _ in groups[1:]]
+        args = (wp_view(tile_last), _splats(means2d, conics, depths), wp_view(opacities), wp_view(colors, v3),
+                wp_view(backgrounds, v3), wp_view(alpha), wp_view(last_ids), _image(adj_rgb, adj_depth, adj_alpha),
+                _splats(adj_means2d, adj_conics, adj_depths))
+        tiles = _tiles(b, width, height)
         with runtime.stream_scope(means2d.device):
-            kc.raster_composite_bwd_launch(
-                _tiles(b, width, height), wp_view(tile_last), _splats(means2d, conics, depths),
-                wp_view(opacities), wp_view(colors, v3), wp_view(backgrounds, v3), wp_view(alpha),
-                wp_view(last_ids), _image(adj_rgb, adj_depth, adj_alpha),
-                _splats(adj_means2d, adj_conics, adj_depths), wp_view(adj_opacities), wp_view(adj_colors, v3))
+            _launch_groups("raster_composite_bwd", means2d.dtype, groups,
+                           lambda i, images: kc.raster_composite_bwd_launch(
+                               tiles, images, *args, wp_view(per_gaussian[i][0]), wp_view(per_gaussian[i][1], v3)))
+        for o, c in per_gaussian[1:]:
+            adj_opacities += o
+            adj_colors += c
         # rgb = ... + (1 - alpha) * background, per image
         t_final = (1.0 - alpha).view(b.n_images, -1, 1)
         adj_backgrounds = (t_final * adj_rgb.view(b.n_images, -1, 3)).sum(1)

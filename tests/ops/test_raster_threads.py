@@ -1,0 +1,87 @@
+"""The CPU rasterizer's compositing launched over groups of views from several threads (ops/_raster_impl.py):
+the same images and gradients as one thread, each view's images in one group, errors surfaced."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from focusgs_warp import runtime
+from focusgs_warp.ops import _raster_impl, rasterize
+from focusgs_warp.runtime import torch_threads
+from test_rasterize import ARGS, make_scene
+
+PER_PAIR = ("means", "quats", "scales")  # their cotangents come through the per-pair (view, Gaussian) buffers
+
+
+def _render_and_grads(scene, w, h, **kw):
+    params = {k: scene[k].clone().requires_grad_(True) for k in ARGS}
+    out = rasterize(**{**scene, **params}, width=w, height=h, **kw)
+    g = torch.Generator().manual_seed(3)
+    cot = [torch.randn(t.shape, generator=g, dtype=t.dtype) for t in (out.rgb, out.depth, out.alpha)]
+    loss = sum((t * c).sum() for t, c in zip((out.rgb, out.depth, out.alpha), cot))
+    loss.backward()
+    return out, {k: params[k].grad for k in ARGS}
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_threaded_cpu_compositing_equals_one_thread(threads):
+    """Images bit for bit; per-pair cotangents bit for bit (each view's images stay in one group, in order);
+    opacity and colour cotangents, summed per group, to float64 rounding. Two Gaussian ranges, so two images
+    share each view (the case a split by image index would race on)."""
+    scene, w, h = make_scene(120, views=3, dtype=torch.float64, seed=4, width=45, height=38)
+    kw = dict(gaussian_ranges=[(0, 120), (30, 120)], background=torch.tensor([0.1, 0.3, 0.6], dtype=torch.float64))
+    with torch_threads(1):
+        one, g_one = _render_and_grads(scene, w, h, **kw)
+    with torch_threads(threads):
+        _render_and_grads(scene, w, h, **kw)  # the first call of a kernel runs its groups one after another
+        many, g_many = _render_and_grads(scene, w, h, **kw)
+    assert float(one.alpha.detach().max()) > 0.5
+    for name in ("rgb", "depth", "alpha"):
+        assert torch.equal(getattr(one, name), getattr(many, name)), name
+    for name in PER_PAIR:
+        assert torch.equal(g_one[name], g_many[name]), name
+    for name in ("opacities", "colors"):
+        assert float(g_one[name].abs().max()) > 0
+        torch.testing.assert_close(g_many[name], g_one[name], rtol=1e-12, atol=1e-12)
+
+
+def _binning(image_view):
+    return _raster_impl.Binning(
+        tile_start=torch.zeros(0), tile_end=torch.zeros(0), pair_ids=torch.zeros(0), tile_bits=0, tiles_x=1,
+        tiles_y=1, n_images=len(image_view), n_gaussians=0, counts_per_image=torch.zeros(0),
+        image_view=torch.tensor(image_view, dtype=torch.int32), visible=torch.zeros(0))
+
+
+@pytest.mark.parametrize("threads, image_view, expected", [
+    (2, [0, 1, 2, 0, 1, 2], [[0, 1, 3, 4], [2, 5]]),
+    (4, [0, 1, 2, 0, 1, 2], [[0, 3], [1, 4], [2, 5]]),  # no more groups than views
+    (3, [5, 5, 2], [[2], [0, 1]]),  # views 2, then 5
+    (1, [0, 1, 2], [[0, 1, 2]]),
+    (2, [0, 0, 0], [[0, 1, 2]]),  # one view: one launch
+])
+def test_image_groups_keep_each_view_in_one_group(threads, image_view, expected):
+    with torch_threads(threads):
+        groups = _raster_impl.image_groups(_binning(image_view), torch.device("cpu"))
+    assert [g.tolist() for g in groups] == expected
+    assert all(g.dtype == torch.int32 for g in groups)
+
+
+def test_run_cpu_parts_runs_every_part_and_raises_after_all_are_done():
+    done = []
+
+    def ok(i):
+        return lambda: done.append(i)
+
+    def bad():
+        raise ValueError("part failed")
+
+    runtime.run_cpu_parts("test-key", [ok(0), ok(1), ok(2)])  # first call of a key: in order, one thread
+    assert done == [0, 1, 2]
+    done.clear()
+    runtime.run_cpu_parts("test-key", [ok(0), ok(1), ok(2)])
+    assert sorted(done) == [0, 1, 2]
+    done.clear()
+    with pytest.raises(ValueError, match="part failed"):
+        runtime.run_cpu_parts("test-key", [ok(0), bad, ok(2)])
+    assert sorted(done) == [0, 2]
