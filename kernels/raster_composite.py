@@ -254,8 +254,10 @@ def raster_composite_bwd(
     acc_d = zero
     start = tiles.tile_start[slot]
     top = tile_last[slot]
+    if not raster_on_cuda(tid):
+        top = last  # no shuffles on CPU: a pixel starts at its own last contributor (later steps add nothing)
     base = raster_tile_view_base(tiles, start, top + 1)
-    # uniform over the tile: every thread runs every step so warp shuffles see all 32 lanes
+    # uniform over the tile on CUDA: every thread runs every step so warp shuffles see all 32 lanes
     for step in range(top - start + 1):
         j = top - step
         pair = tiles.pair_ids[j]
