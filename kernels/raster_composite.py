@@ -1,9 +1,9 @@
 """Front-to-back alpha compositing per pixel, forward and hand-written backward.
 
-One thread per pixel of the launch's ``images`` (a list of image indices); threads ``256 b .. 256 b + 255``
-are the 16x16 pixels of tile ``b % tiles`` of image ``images[b // tiles]``, so a CUDA block is a tile and every
-thread of a tile walks the same sorted list. On CPU, where Warp runs a launch on one thread, the op launches
-disjoint image lists from several threads (``focusgs_warp.ops._raster_impl``).
+One thread per pixel of the launch's ``blocks`` (a list of tile indices ``image * tiles + tile``); threads
+``256 k .. 256 k + 255`` are the 16x16 pixels of tile ``blocks[k]``, so a CUDA block is a tile and every thread
+of a tile walks the same sorted list. On CPU, where Warp runs a launch on one thread, the op launches disjoint
+tile lists from several threads (``focusgs_warp.ops._raster_impl``).
 Constants are gsplat's: alpha = min(0.99, o exp(-sigma)), skipped below 1/255, and compositing stops
 (excluding that Gaussian) once transmittance would fall to 1e-4 or below.
 
@@ -79,13 +79,13 @@ def raster_on_cuda(dummy: int) -> bool: ...
 
 
 @wp.func
-def raster_pixel_of(tid: int, grid: RasterGrid, images: wp.array(dtype=int)) -> wp.vec4i:
-    # (image, tile slot within image, px, py) of thread tid of a launch over the listed images
-    block = tid // BLOCK
-    local = tid - block * BLOCK
-    k = block // grid.tiles_per_image
-    img = images[k]
-    tile = block - k * grid.tiles_per_image
+def raster_pixel_of(tid: int, grid: RasterGrid, blocks: wp.array(dtype=int)) -> wp.vec4i:
+    # (image, tile slot within image, px, py) of thread tid of a launch over the listed tiles
+    k = tid // BLOCK
+    local = tid - k * BLOCK
+    block = blocks[k]
+    img = block // grid.tiles_per_image
+    tile = block - img * grid.tiles_per_image
     ty = tile // grid.tiles_x
     tx = tile - ty * grid.tiles_x
     return wp.vec4i(img, tile, tx * TILE + local % TILE, ty * TILE + local // TILE)
@@ -113,7 +113,7 @@ def raster_tile_view_base(tiles: RasterTiles, start: int, end: int) -> int:
 @wp.kernel
 def raster_composite_fwd(
     tiles: RasterTiles,
-    images: wp.array(dtype=int),
+    blocks: wp.array(dtype=int),
     splats: Any,
     opacities: wp.array(dtype=Any),
     colors: wp.array(dtype=Any),
@@ -124,7 +124,7 @@ def raster_composite_fwd(
     tile_last: wp.array(dtype=int),
 ):
     tid = wp.tid()
-    p = raster_pixel_of(tid, tiles.grid, images)
+    p = raster_pixel_of(tid, tiles.grid, blocks)
     if p[2] >= tiles.grid.width or p[3] >= tiles.grid.height:
         return
     slot = (p[0] << tiles.grid.tile_bits) + p[1]
@@ -227,7 +227,7 @@ def raster_scatter_adjoints(tid: int, valid: bool, pair: int, n: int, v_m: Any, 
 @wp.kernel
 def raster_composite_bwd(
     tiles: RasterTiles,
-    images: wp.array(dtype=int),
+    blocks: wp.array(dtype=int),
     tile_last: wp.array(dtype=int),
     splats: Any,
     opacities: wp.array(dtype=Any),
@@ -242,7 +242,7 @@ def raster_composite_bwd(
     adj_colors: wp.array(dtype=Any),
 ):
     tid = wp.tid()
-    p = raster_pixel_of(tid, tiles.grid, images)
+    p = raster_pixel_of(tid, tiles.grid, blocks)
     slot = (p[0] << tiles.grid.tile_bits) + p[1]
     zero = opacities.dtype(0.0)
     px = type(zero)(p[2]) + type(zero)(0.5)
@@ -309,24 +309,25 @@ def raster_image(rgb: wp.array, depth: wp.array, alpha: wp.array):
     return fill_struct(RasterImage[depth.dtype], rgb=rgb, depth=depth, alpha=alpha)
 
 
-def _dim(tiles, images: wp.array) -> int:
-    return images.shape[0] * tiles.grid.tiles_per_image * BLOCK
-
-
-def raster_composite_fwd_launch(tiles, images: wp.array, splats, opacities: wp.array, colors: wp.array,
+def raster_composite_fwd_launch(tiles, blocks: wp.array, splats, opacities: wp.array, colors: wp.array,
                                 backgrounds: wp.array, image, last_ids: wp.array, tile_last: wp.array) -> None:
-    """Composite every pixel of the listed ``images`` (int32 indices, distinct) into ``image``; ``tile_last``
-    must hold -1 (max of ``last_ids``). Launches over disjoint image lists write disjoint pixels and tiles."""
-    wp.launch(raster_composite_fwd, dim=_dim(tiles, images), block_dim=BLOCK, device=last_ids.device,
-              inputs=[tiles, images, splats, opacities, colors, backgrounds], outputs=[image, last_ids, tile_last])
+    """Composite every pixel of the listed tiles (``blocks``: distinct int32 ``image * tiles + tile``) into
+    ``image``; ``tile_last`` must hold -1 (max of ``last_ids``). Launches over disjoint tile lists write disjoint
+    pixels and tiles."""
+    if blocks.shape[0] == 0:
+        return
+    wp.launch(raster_composite_fwd, dim=blocks.shape[0] * BLOCK, block_dim=BLOCK, device=last_ids.device,
+              inputs=[tiles, blocks, splats, opacities, colors, backgrounds], outputs=[image, last_ids, tile_last])
 
 
-def raster_composite_bwd_launch(tiles, images: wp.array, tile_last: wp.array, splats, opacities: wp.array,
+def raster_composite_bwd_launch(tiles, blocks: wp.array, tile_last: wp.array, splats, opacities: wp.array,
                                 colors: wp.array, backgrounds: wp.array, out_alpha: wp.array, last_ids: wp.array,
                                 adj_image, adj_splats, adj_opacities: wp.array, adj_colors: wp.array) -> None:
-    """Accumulate the compositing VJP of the listed ``images`` into zero-initialised ``adj_splats`` (per pair),
-    ``adj_opacities`` and ``adj_colors`` (per Gaussian, so shared by every image)."""
-    wp.launch(raster_composite_bwd, dim=_dim(tiles, images), block_dim=BLOCK, device=last_ids.device,
-              inputs=[tiles, images, tile_last, splats, opacities, colors, backgrounds, out_alpha, last_ids,
+    """Accumulate the compositing VJP of the listed tiles into zero-initialised ``adj_splats`` (per pair: shared
+    by the tiles of one view's images), ``adj_opacities`` and ``adj_colors`` (per Gaussian: shared by all)."""
+    if blocks.shape[0] == 0:
+        return
+    wp.launch(raster_composite_bwd, dim=blocks.shape[0] * BLOCK, block_dim=BLOCK, device=last_ids.device,
+              inputs=[tiles, blocks, tile_last, splats, opacities, colors, backgrounds, out_alpha, last_ids,
                       adj_image],
               outputs=[adj_splats, adj_opacities, adj_colors])

@@ -4,10 +4,11 @@ Buffers are torch tensors (torch's caching allocator on CUDA) viewed by Warp wit
 :func:`focusgs_warp.runtime.wp_view`. Every launch goes through the kernel's launcher, runs on the Warp
 device of its input tensors and on torch's current CUDA stream.
 
-On CPU, where Warp runs each launch on one thread, the compositing kernels are launched over groups of views
-from :func:`focusgs_warp.runtime.cpu_launch_threads` threads (:func:`image_groups`). A view's images stay in one
-group, in order, so every per-pair cotangent sums in the serial order; the per-Gaussian opacity and colour
-cotangents are summed per group and then added, so they may differ from a one-thread run by float rounding.
+On CPU, where Warp runs each launch on one thread, the compositing kernels are launched over groups of tiles
+from :func:`focusgs_warp.runtime.cpu_launch_threads` threads (:func:`tile_groups`): the forward over every n-th
+tile, the backward over whole views, so a view's tiles stay in one group, in order, and every per-pair cotangent
+sums in the one-thread order. The per-Gaussian opacity and colour cotangents are summed per group and then
+added, so they may differ from a one-thread run by float rounding. A backward of one view runs on one thread.
 """
 
 from __future__ import annotations
@@ -183,25 +184,32 @@ def _image(rgb, depth, alpha):
     return kc.raster_image(wp_view(rgb, _vec(3, rgb.dtype)), wp_view(depth), wp_view(alpha))
 
 
-def image_groups(b: Binning, device: torch.device) -> list[torch.Tensor]:
-    """The image lists [int32] the compositing kernels are launched over: all images in one list on CUDA (and on
-    one CPU thread); on CPU up to ``cpu_launch_threads()`` lists of whole views (contiguous runs of the sorted
-    view indices), each in ascending image order."""
+def tile_groups(b: Binning, device: torch.device, *, by_view: bool) -> list[torch.Tensor]:
+    """The tile lists [int32, ``image * tiles + tile``] the compositing kernels are launched over: every tile in
+    one list on CUDA and on one CPU thread. On CPU, up to ``cpu_launch_threads()`` lists: with ``by_view`` (the
+    backward) the tiles of whole views (contiguous runs of the sorted view indices), in ascending order, so a
+    view's per-pair sums keep their one-thread order; without (the forward) every ``n``-th tile, which balances
+    cheap and dear rows."""
+    per_image = b.tiles_x * b.tiles_y
+    n_tiles = b.n_images * per_image
     threads = runtime.cpu_launch_threads() if device.type == "cpu" else 1
-    image_view = b.image_view.tolist() if threads > 1 else []  # a CPU tensor here: no device read
+    if threads == 1 or n_tiles <= 1:
+        return [torch.arange(n_tiles, dtype=torch.int32, device=device)]
+    if not by_view:
+        return [torch.arange(g, n_tiles, threads, dtype=torch.int32) for g in range(min(threads, n_tiles))]
+    image_view = b.image_view.tolist()  # a CPU tensor here: no device read
     views = sorted(set(image_view))
-    if len(views) <= 1:
-        return [torch.arange(b.n_images, dtype=torch.int32, device=device)]
     n_groups = min(threads, len(views))
     group_of = {v: i * n_groups // len(views) for i, v in enumerate(views)}
-    groups = [[] for _ in range(n_groups)]
+    images = [[] for _ in range(n_groups)]
     for image, v in enumerate(image_view):
-        groups[group_of[v]].append(image)
-    return [torch.tensor(g, dtype=torch.int32) for g in groups]
+        images[group_of[v]].append(image)
+    tiles = torch.arange(per_image, dtype=torch.int32)
+    return [(torch.tensor(g, dtype=torch.int32)[:, None] * per_image + tiles).reshape(-1) for g in images]
 
 
 def _launch_groups(kernel, dtype: torch.dtype, groups: list[torch.Tensor], launch) -> None:
-    """``launch(group index, wp image list)`` for every group: concurrently on CPU (one group = one launch)."""
+    """``launch(group index, wp tile list)`` for every group: concurrently on CPU (one group = one launch)."""
     parts = [lambda i=i, g=g: launch(i, wp_view(g)) for i, g in enumerate(groups)]
     if len(parts) == 1:
         parts[0]()
@@ -229,8 +237,8 @@ class Composite(torch.autograd.Function):
                 _image(rgb, depth, alpha), wp_view(last_ids), wp_view(tile_last))
         tiles = _tiles(b, width, height)
         with runtime.stream_scope(means2d.device):
-            _launch_groups("raster_composite_fwd", means2d.dtype, image_groups(b, means2d.device),
-                           lambda _i, images: kc.raster_composite_fwd_launch(tiles, images, *args))
+            _launch_groups("raster_composite_fwd", means2d.dtype, tile_groups(b, means2d.device, by_view=False),
+                           lambda _i, blocks: kc.raster_composite_fwd_launch(tiles, blocks, *args))
         ctx.save_for_backward(means2d, conics, depths, opacities, colors, backgrounds, alpha, last_ids, tile_last)
         ctx.binning = binning
         ctx.size = (width, height)
@@ -252,7 +260,7 @@ class Composite(torch.autograd.Function):
         adj_opacities = torch.zeros_like(opacities)
         adj_colors = torch.zeros_like(colors)
         v3 = _vec(3, means2d.dtype)
-        groups = image_groups(b, means2d.device)
+        groups = tile_groups(b, means2d.device, by_view=True)
         # per group: its own per-Gaussian cotangents (the first group's are the outputs), added after
         per_gaussian = [(adj_opacities, adj_colors)] + [(torch.zeros_like(opacities), torch.zeros_like(colors))
                                                         for _ in groups[1:]]
@@ -262,8 +270,8 @@ class Composite(torch.autograd.Function):
         tiles = _tiles(b, width, height)
         with runtime.stream_scope(means2d.device):
             _launch_groups("raster_composite_bwd", means2d.dtype, groups,
-                           lambda i, images: kc.raster_composite_bwd_launch(
-                               tiles, images, *args, wp_view(per_gaussian[i][0]), wp_view(per_gaussian[i][1], v3)))
+                           lambda i, blocks: kc.raster_composite_bwd_launch(
+                               tiles, blocks, *args, wp_view(per_gaussian[i][0]), wp_view(per_gaussian[i][1], v3)))
         for o, c in per_gaussian[1:]:
             adj_opacities += o
             adj_colors += c

@@ -65,8 +65,8 @@ def _tiles(depths, device):
     return kb.raster_tiles(grid, wp_view(start), wp_view(end), wp_view(pair_ids)), keep
 
 
-def _all_images(device):
-    return wp_view(torch.zeros(1, dtype=torch.int32, device=device))  # the one image's index
+def _all_tiles(device):
+    return wp_view(torch.arange(4, dtype=torch.int32, device=device))  # the one image's 2 x 2 tiles
 
 
 def _run_fwd(inputs, device):
@@ -79,7 +79,7 @@ def _run_fwd(inputs, device):
     alpha = torch.empty(H * W, dtype=m2.dtype, device=device)
     last_ids = torch.empty(H * W, dtype=torch.int32, device=device)
     tile_last = torch.full((4,), -1, dtype=torch.int32, device=device)
-    kc.raster_composite_fwd_launch(tiles, _all_images(device), splats, wp_view(opac), wp_view(colors, vec(3, s)),
+    kc.raster_composite_fwd_launch(tiles, _all_tiles(device), splats, wp_view(opac), wp_view(colors, vec(3, s)),
                                    wp_view(bg, vec(3, s)),
                                    kc.raster_image(wp_view(rgb, vec(3, s)), wp_view(depth), wp_view(alpha)),
                                    wp_view(last_ids), wp_view(tile_last))
@@ -111,7 +111,7 @@ def test_bwd_matches_torch_autograd(device, wdev):
     out = [torch.zeros_like(t) for t in (m2, conics, depths, opac, colors)]
     v3 = vec(3, wp_float(torch.float64))
     kc.raster_composite_bwd_launch(
-        tiles, _all_images(device), wp_view(tile_last), splats, wp_view(opac), wp_view(colors, v3), wp_view(bg, v3),
+        tiles, _all_tiles(device), wp_view(tile_last), splats, wp_view(opac), wp_view(colors, v3), wp_view(bg, v3),
         wp_view(alpha), wp_view(last_ids), kc.raster_image(wp_view(adj[0], v3), wp_view(adj[1]), wp_view(adj[2])),
         kp.raster_splats(wp_view(out[0], vec(2, wp_float(torch.float64))), wp_view(out[1], v3), wp_view(out[2])),
         wp_view(out[3]), wp_view(out[4], v3))

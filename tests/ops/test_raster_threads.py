@@ -1,5 +1,5 @@
-"""The CPU rasterizer's compositing launched over groups of views from several threads (ops/_raster_impl.py):
-the same images and gradients as one thread, each view's images in one group, errors surfaced."""
+"""The CPU rasterizer's compositing launched over groups of tiles from several threads (ops/_raster_impl.py):
+the same images and gradients as one thread, each view's tiles in one backward group, errors surfaced."""
 
 from __future__ import annotations
 
@@ -24,12 +24,12 @@ def _render_and_grads(scene, w, h, **kw):
     return out, {k: params[k].grad for k in ARGS}
 
 
-@pytest.mark.parametrize("threads", [2, 3])
-def test_threaded_cpu_compositing_equals_one_thread(threads):
-    """Images bit for bit; per-pair cotangents bit for bit (each view's images stay in one group, in order);
+@pytest.mark.parametrize("threads, views", [(2, 3), (3, 3), (2, 1)])
+def test_threaded_cpu_compositing_equals_one_thread(threads, views):
+    """Images bit for bit; per-pair cotangents bit for bit (each view's tiles stay in one group, in order);
     opacity and colour cotangents, summed per group, to float64 rounding. Two Gaussian ranges, so two images
-    share each view (the case a split by image index would race on)."""
-    scene, w, h = make_scene(120, views=3, dtype=torch.float64, seed=4, width=45, height=38)
+    share each view (the case a split by image would race on); one view: the forward alone is split."""
+    scene, w, h = make_scene(120, views=views, dtype=torch.float64, seed=4, width=45, height=38)
     kw = dict(gaussian_ranges=[(0, 120), (30, 120)], background=torch.tensor([0.1, 0.3, 0.6], dtype=torch.float64))
     with torch_threads(1):
         one, g_one = _render_and_grads(scene, w, h, **kw)
@@ -46,25 +46,38 @@ def test_threaded_cpu_compositing_equals_one_thread(threads):
         torch.testing.assert_close(g_many[name], g_one[name], rtol=1e-12, atol=1e-12)
 
 
-def _binning(image_view):
+def _binning(image_view, tiles_x=2, tiles_y=1):
     return _raster_impl.Binning(
-        tile_start=torch.zeros(0), tile_end=torch.zeros(0), pair_ids=torch.zeros(0), tile_bits=0, tiles_x=1,
-        tiles_y=1, n_images=len(image_view), n_gaussians=0, counts_per_image=torch.zeros(0),
+        tile_start=torch.zeros(0), tile_end=torch.zeros(0), pair_ids=torch.zeros(0), tile_bits=0, tiles_x=tiles_x,
+        tiles_y=tiles_y, n_images=len(image_view), n_gaussians=0, counts_per_image=torch.zeros(0),
         image_view=torch.tensor(image_view, dtype=torch.int32), visible=torch.zeros(0))
 
 
 @pytest.mark.parametrize("threads, image_view, expected", [
-    (2, [0, 1, 2, 0, 1, 2], [[0, 1, 3, 4], [2, 5]]),
-    (4, [0, 1, 2, 0, 1, 2], [[0, 3], [1, 4], [2, 5]]),  # no more groups than views
-    (3, [5, 5, 2], [[2], [0, 1]]),  # views 2, then 5
-    (1, [0, 1, 2], [[0, 1, 2]]),
-    (2, [0, 0, 0], [[0, 1, 2]]),  # one view: one launch
+    # two tiles per image: image i owns tiles 2i, 2i + 1
+    (2, [0, 1, 2, 0, 1, 2], [[0, 1, 2, 3, 6, 7, 8, 9], [4, 5, 10, 11]]),
+    (4, [0, 1, 2, 0, 1, 2], [[0, 1, 6, 7], [2, 3, 8, 9], [4, 5, 10, 11]]),  # no more groups than views
+    (3, [5, 5, 2], [[4, 5], [0, 1, 2, 3]]),  # views 2, then 5
+    (1, [0, 1, 2], [[0, 1, 2, 3, 4, 5]]),
+    (2, [0, 0, 0], [[0, 1, 2, 3, 4, 5]]),  # one view: one launch
 ])
-def test_image_groups_keep_each_view_in_one_group(threads, image_view, expected):
+def test_backward_tile_groups_keep_each_view_in_one_group(threads, image_view, expected):
     with torch_threads(threads):
-        groups = _raster_impl.image_groups(_binning(image_view), torch.device("cpu"))
+        groups = _raster_impl.tile_groups(_binning(image_view), torch.device("cpu"), by_view=True)
     assert [g.tolist() for g in groups] == expected
     assert all(g.dtype == torch.int32 for g in groups)
+
+
+@pytest.mark.parametrize("threads, expected", [
+    (2, [[0, 2, 4], [1, 3, 5]]),
+    (4, [[0, 4], [1, 5], [2], [3]]),
+    (8, [[0], [1], [2], [3], [4], [5]]),  # no more groups than tiles
+    (1, [[0, 1, 2, 3, 4, 5]]),
+])
+def test_forward_tile_groups_take_every_nth_tile(threads, expected):
+    with torch_threads(threads):
+        groups = _raster_impl.tile_groups(_binning([0], tiles_x=3, tiles_y=2), torch.device("cpu"), by_view=False)
+    assert [g.tolist() for g in groups] == expected
 
 
 def test_run_cpu_parts_runs_every_part_and_raises_after_all_are_done():
