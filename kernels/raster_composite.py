@@ -9,6 +9,10 @@ Constants are gsplat's: alpha = min(0.99, o exp(-sigma)), skipped below 1/255, a
 
 The depth channel is composited like a colour: ``depth = sum_i w_i z_i`` (not divided by alpha).
 
+On CPU a step is skipped before its exponential when ``sigma > ln(255 o) + CUTOFF_MARGIN`` (per Gaussian, from
+:func:`raster_composite_cutoffs`): such a step has ``alpha < 1/255`` and the exact test would skip it too, so
+the images are the same; most of a tile's list lies outside most of its pixels' ellipses.
+
 Backward walks each tile's list back to front, recovering T by division as gsplat does. On CUDA the
 per-Gaussian gradients of the 32 pixels of a warp are summed with shuffles and added with one atomic
 per warp (the loop is uniform over the tile for that reason); on CPU every pixel adds its own.
@@ -23,13 +27,16 @@ import warp as wp
 
 from focusgs_warp.kernels.generic import fill_struct, float_struct, overload_floats, vec
 from focusgs_warp.kernels.raster_binning import TILE, RasterGrid, RasterTiles
-from focusgs_warp.kernels.raster_project import ALPHA_MIN, RasterSplats, raster_sigma
+from focusgs_warp.kernels.raster_project import ALPHA_MIN, RasterSplats, raster_cutoff_level, raster_sigma
 
 wp.set_module_options({"enable_backward": False})
 
 ALPHA_MAX = 0.99
 T_MIN = 1e-4
 BLOCK = TILE * TILE
+CUTOFF_MARGIN = 1e-3
+"""Added to ``ln(255 o)`` for the CPU's skip test ``sigma > cutoff`` (before the exponential): far above the
+float rounding of ``o exp(-sigma) < ALPHA_MIN``, so every skipped step is one the exact test would skip."""
 
 RasterImage = float_struct("RasterImage", __name__, lambda s: {
     "rgb": wp.array(dtype=vec(3, s)),  # [I*H*W]
@@ -111,11 +118,22 @@ def raster_tile_view_base(tiles: RasterTiles, start: int, end: int) -> int:
 
 
 @wp.kernel
+def raster_composite_cutoffs(
+    opacities: wp.array(dtype=Any),
+    # outputs
+    cutoffs: wp.array(dtype=Any),
+):
+    n = wp.tid()
+    cutoffs[n] = raster_cutoff_level(opacities[n]) + opacities.dtype(CUTOFF_MARGIN)
+
+
+@wp.kernel
 def raster_composite_fwd(
     tiles: RasterTiles,
     blocks: wp.array(dtype=int),
     splats: Any,
     opacities: wp.array(dtype=Any),
+    cutoffs: wp.array(dtype=Any),
     colors: wp.array(dtype=Any),
     backgrounds: wp.array(dtype=Any),
     # outputs
@@ -144,6 +162,9 @@ def raster_composite_fwd(
         sigma = raster_offset_and_sigma(splats.means2d[pair], splats.conics[pair], px, py)[2]
         if sigma < zero:
             continue
+        if not raster_on_cuda(tid):  # CPU: most steps are far outside the ellipse; skip them before the exp
+            if sigma > cutoffs[n]:
+                continue
         alpha = wp.min(type(zero)(ALPHA_MAX), opacities[n] * wp.exp(-sigma))
         if alpha < type(zero)(ALPHA_MIN):
             continue
@@ -231,6 +252,7 @@ def raster_composite_bwd(
     tile_last: wp.array(dtype=int),
     splats: Any,
     opacities: wp.array(dtype=Any),
+    cutoffs: wp.array(dtype=Any),
     colors: wp.array(dtype=Any),
     backgrounds: wp.array(dtype=Any),
     out_alpha: wp.array(dtype=Any),
@@ -264,6 +286,9 @@ def raster_composite_bwd(
         n = pair - base
         c = splats.conics[pair]
         off = raster_offset_and_sigma(splats.means2d[pair], c, px, py)
+        if not raster_on_cuda(tid):  # CPU: a step that adds nothing is skipped (no lanes to keep in step)
+            if off[2] < zero or off[2] > cutoffs[n]:
+                continue
         vis = wp.exp(-off[2])
         o = opacities[n]
         alpha = wp.min(type(zero)(ALPHA_MAX), o * vis)
@@ -291,11 +316,12 @@ def raster_composite_bwd(
 
 
 def _scalars(s):
-    return {"opacities": wp.array(dtype=s), "colors": wp.array(dtype=vec(3, s)),
+    return {"opacities": wp.array(dtype=s), "cutoffs": wp.array(dtype=s), "colors": wp.array(dtype=vec(3, s)),
             "backgrounds": wp.array(dtype=vec(3, s)), "splats": RasterSplats[s]}
 
 
 overload_floats(raster_composite_fwd, lambda s: {**_scalars(s), "image": RasterImage[s]})
+overload_floats(raster_composite_cutoffs, lambda s: {"opacities": wp.array(dtype=s), "cutoffs": wp.array(dtype=s)})
 overload_floats(raster_composite_bwd, lambda s: {
     **_scalars(s), "out_alpha": wp.array(dtype=s), "adj_image": RasterImage[s], "adj_splats": RasterSplats[s],
     "adj_opacities": wp.array(dtype=s), "adj_colors": wp.array(dtype=vec(3, s))})
@@ -309,25 +335,35 @@ def raster_image(rgb: wp.array, depth: wp.array, alpha: wp.array):
     return fill_struct(RasterImage[depth.dtype], rgb=rgb, depth=depth, alpha=alpha)
 
 
-def raster_composite_fwd_launch(tiles, blocks: wp.array, splats, opacities: wp.array, colors: wp.array,
-                                backgrounds: wp.array, image, last_ids: wp.array, tile_last: wp.array) -> None:
+def raster_composite_cutoffs_launch(opacities: wp.array, cutoffs: wp.array) -> None:
+    """``cutoffs[n] = ln(255 o_n) + CUTOFF_MARGIN`` (the compositing kernels' CPU skip test; unread on CUDA)."""
+    if opacities.shape[0]:
+        wp.launch(raster_composite_cutoffs, dim=opacities.shape[0], inputs=[opacities], outputs=[cutoffs],
+                  device=opacities.device)
+
+
+def raster_composite_fwd_launch(tiles, blocks: wp.array, splats, opacities: wp.array, cutoffs: wp.array,
+                                colors: wp.array, backgrounds: wp.array, image, last_ids: wp.array,
+                                tile_last: wp.array) -> None:
     """Composite every pixel of the listed tiles (``blocks``: distinct int32 ``image * tiles + tile``) into
     ``image``; ``tile_last`` must hold -1 (max of ``last_ids``). Launches over disjoint tile lists write disjoint
-    pixels and tiles."""
+    pixels and tiles. ``cutoffs``: :func:`raster_composite_cutoffs_launch`'s, on CPU (any array on CUDA)."""
     if blocks.shape[0] == 0:
         return
     wp.launch(raster_composite_fwd, dim=blocks.shape[0] * BLOCK, block_dim=BLOCK, device=last_ids.device,
-              inputs=[tiles, blocks, splats, opacities, colors, backgrounds], outputs=[image, last_ids, tile_last])
+              inputs=[tiles, blocks, splats, opacities, cutoffs, colors, backgrounds],
+              outputs=[image, last_ids, tile_last])
 
 
 def raster_composite_bwd_launch(tiles, blocks: wp.array, tile_last: wp.array, splats, opacities: wp.array,
-                                colors: wp.array, backgrounds: wp.array, out_alpha: wp.array, last_ids: wp.array,
-                                adj_image, adj_splats, adj_opacities: wp.array, adj_colors: wp.array) -> None:
+                                cutoffs: wp.array, colors: wp.array, backgrounds: wp.array, out_alpha: wp.array,
+                                last_ids: wp.array, adj_image, adj_splats, adj_opacities: wp.array,
+                                adj_colors: wp.array) -> None:
     """Accumulate the compositing VJP of the listed tiles into zero-initialised ``adj_splats`` (per pair: shared
     by the tiles of one view's images), ``adj_opacities`` and ``adj_colors`` (per Gaussian: shared by all)."""
     if blocks.shape[0] == 0:
         return
     wp.launch(raster_composite_bwd, dim=blocks.shape[0] * BLOCK, block_dim=BLOCK, device=last_ids.device,
-              inputs=[tiles, blocks, tile_last, splats, opacities, colors, backgrounds, out_alpha, last_ids,
-                      adj_image],
+              inputs=[tiles, blocks, tile_last, splats, opacities, cutoffs, colors, backgrounds, out_alpha,
+                      last_ids, adj_image],
               outputs=[adj_splats, adj_opacities, adj_colors])

@@ -208,6 +208,17 @@ def tile_groups(b: Binning, device: torch.device, *, by_view: bool) -> list[torc
     return [(torch.tensor(g, dtype=torch.int32)[:, None] * per_image + tiles).reshape(-1) for g in images]
 
 
+def _cutoffs(opacities: torch.Tensor) -> torch.Tensor:
+    """Each Gaussian's CPU skip level ``ln(255 o) + margin`` (kernels/raster_composite.py); CUDA reads none."""
+    from focusgs_warp.kernels import raster_composite as kc
+
+    if opacities.device.type != "cpu":
+        return opacities[:0]
+    cutoffs = torch.empty_like(opacities)
+    kc.raster_composite_cutoffs_launch(wp_view(opacities), wp_view(cutoffs))
+    return cutoffs
+
+
 def _launch_groups(kernel, dtype: torch.dtype, groups: list[torch.Tensor], launch) -> None:
     """``launch(group index, wp tile list)`` for every group: concurrently on CPU (one group = one launch)."""
     parts = [lambda i=i, g=g: launch(i, wp_view(g)) for i, g in enumerate(groups)]
@@ -233,13 +244,15 @@ class Composite(torch.autograd.Function):
         last_ids = torch.empty(pixels, dtype=torch.int32, device=means2d.device)
         tile_last = torch.full_like(b.tile_start, -1)
         v3 = _vec(3, means2d.dtype)
-        args = (_splats(means2d, conics, depths), wp_view(opacities), wp_view(colors, v3), wp_view(backgrounds, v3),
-                _image(rgb, depth, alpha), wp_view(last_ids), wp_view(tile_last))
+        cutoffs = _cutoffs(opacities)
+        args = (_splats(means2d, conics, depths), wp_view(opacities), wp_view(cutoffs), wp_view(colors, v3),
+                wp_view(backgrounds, v3), _image(rgb, depth, alpha), wp_view(last_ids), wp_view(tile_last))
         tiles = _tiles(b, width, height)
         with runtime.stream_scope(means2d.device):
             _launch_groups("raster_composite_fwd", means2d.dtype, tile_groups(b, means2d.device, by_view=False),
                            lambda _i, blocks: kc.raster_composite_fwd_launch(tiles, blocks, *args))
-        ctx.save_for_backward(means2d, conics, depths, opacities, colors, backgrounds, alpha, last_ids, tile_last)
+        ctx.save_for_backward(means2d, conics, depths, opacities, cutoffs, colors, backgrounds, alpha, last_ids,
+                              tile_last)
         ctx.binning = binning
         ctx.size = (width, height)
         return rgb, depth, alpha
@@ -248,7 +261,8 @@ class Composite(torch.autograd.Function):
     def backward(ctx, adj_rgb, adj_depth, adj_alpha):
         from focusgs_warp.kernels import raster_composite as kc
 
-        means2d, conics, depths, opacities, colors, backgrounds, alpha, last_ids, tile_last = ctx.saved_tensors
+        saved = ctx.saved_tensors
+        means2d, conics, depths, opacities, cutoffs, colors, backgrounds, alpha, last_ids, tile_last = saved
         b = ctx.binning
         width, height = ctx.size
         adj_rgb = _grad(adj_rgb, alpha, 3).contiguous()
@@ -264,9 +278,9 @@ class Composite(torch.autograd.Function):
         # per group: its own per-Gaussian cotangents (the first group's are the outputs), added after
         per_gaussian = [(adj_opacities, adj_colors)] + [(torch.zeros_like(opacities), torch.zeros_like(colors))
                                                         for _ in groups[1:]]
-        args = (wp_view(tile_last), _splats(means2d, conics, depths), wp_view(opacities), wp_view(colors, v3),
-                wp_view(backgrounds, v3), wp_view(alpha), wp_view(last_ids), _image(adj_rgb, adj_depth, adj_alpha),
-                _splats(adj_means2d, adj_conics, adj_depths))
+        args = (wp_view(tile_last), _splats(means2d, conics, depths), wp_view(opacities), wp_view(cutoffs),
+                wp_view(colors, v3), wp_view(backgrounds, v3), wp_view(alpha), wp_view(last_ids),
+                _image(adj_rgb, adj_depth, adj_alpha), _splats(adj_means2d, adj_conics, adj_depths))
         tiles = _tiles(b, width, height)
         with runtime.stream_scope(means2d.device):
             _launch_groups("raster_composite_bwd", means2d.dtype, groups,

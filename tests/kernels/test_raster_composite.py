@@ -69,8 +69,15 @@ def _all_tiles(device):
     return wp_view(torch.arange(4, dtype=torch.int32, device=device))  # the one image's 2 x 2 tiles
 
 
-def _run_fwd(inputs, device):
+def _cutoffs(opac):
+    out = torch.empty_like(opac)
+    kc.raster_composite_cutoffs_launch(wp_view(opac), wp_view(out))
+    return out
+
+
+def _run_fwd(inputs, device, cutoffs=None):
     m2, conics, depths, opac, colors, bg = inputs
+    cutoffs = _cutoffs(opac) if cutoffs is None else cutoffs
     s = wp_float(m2.dtype)
     tiles, keep = _tiles(depths, device)
     splats = kp.raster_splats(wp_view(m2, vec(2, s)), wp_view(conics, vec(3, s)), wp_view(depths))
@@ -79,8 +86,8 @@ def _run_fwd(inputs, device):
     alpha = torch.empty(H * W, dtype=m2.dtype, device=device)
     last_ids = torch.empty(H * W, dtype=torch.int32, device=device)
     tile_last = torch.full((4,), -1, dtype=torch.int32, device=device)
-    kc.raster_composite_fwd_launch(tiles, _all_tiles(device), splats, wp_view(opac), wp_view(colors, vec(3, s)),
-                                   wp_view(bg, vec(3, s)),
+    kc.raster_composite_fwd_launch(tiles, _all_tiles(device), splats, wp_view(opac), wp_view(cutoffs),
+                                   wp_view(colors, vec(3, s)), wp_view(bg, vec(3, s)),
                                    kc.raster_image(wp_view(rgb, vec(3, s)), wp_view(depth), wp_view(alpha)),
                                    wp_view(last_ids), wp_view(tile_last))
     return (rgb, depth, alpha, last_ids, tile_last), (tiles, splats, keep)
@@ -111,8 +118,8 @@ def test_bwd_matches_torch_autograd(device, wdev):
     out = [torch.zeros_like(t) for t in (m2, conics, depths, opac, colors)]
     v3 = vec(3, wp_float(torch.float64))
     kc.raster_composite_bwd_launch(
-        tiles, _all_tiles(device), wp_view(tile_last), splats, wp_view(opac), wp_view(colors, v3), wp_view(bg, v3),
-        wp_view(alpha), wp_view(last_ids), kc.raster_image(wp_view(adj[0], v3), wp_view(adj[1]), wp_view(adj[2])),
+        tiles, _all_tiles(device), wp_view(tile_last), splats, wp_view(opac), wp_view(_cutoffs(opac)),
+        wp_view(colors, v3), wp_view(bg, v3), wp_view(alpha), wp_view(last_ids), kc.raster_image(wp_view(adj[0], v3), wp_view(adj[1]), wp_view(adj[2])),
         kp.raster_splats(wp_view(out[0], vec(2, wp_float(torch.float64))), wp_view(out[1], v3), wp_view(out[2])),
         wp_view(out[3]), wp_view(out[4], v3))
     leaves = [t.detach().cpu().clone().requires_grad_(True) for t in (m2, conics, depths, opac, colors)]
@@ -122,3 +129,24 @@ def test_bwd_matches_torch_autograd(device, wdev):
     for got, want in zip(out, expect):
         torch.testing.assert_close(got.cpu(), want, rtol=1e-8, atol=1e-9)
     assert float(expect[0].abs().max()) > 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cutoffs_are_ln_255_o_plus_the_margin(device, wdev, dtype):
+    opac = torch.tensor([1 / 255, 0.01, 0.5, 0.99], dtype=dtype, device=device)
+    expected = torch.log(255 * opac.cpu().double()) + kc.CUTOFF_MARGIN
+    torch.testing.assert_close(_cutoffs(opac).cpu().double(), expected, rtol=1e-6, atol=1e-6)
+
+
+def test_the_cpu_skip_test_drops_only_steps_the_exact_test_drops(device, wdev):
+    """Images with the cutoffs equal, bit for bit, images with no skip (cutoffs +inf); cutoffs below ln(255 o)
+    change them, so the kernel does read them on CPU."""
+    inputs = _inputs(torch.float32, device)
+    opac = inputs[3]
+    with_skip = _run_fwd(inputs, device)[0]
+    no_skip = _run_fwd(inputs, device, cutoffs=torch.full_like(opac, float("inf")))[0]
+    for a, b in zip(with_skip[:3], no_skip[:3]):
+        assert torch.equal(a, b)
+    if torch.device(device).type == "cpu":
+        too_low = _run_fwd(inputs, device, cutoffs=_cutoffs(opac) - 2.0)[0]
+        assert not torch.equal(too_low[2], no_skip[2])
