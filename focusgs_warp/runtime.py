@@ -81,7 +81,7 @@ def stream_scope(device: torch.device | str):
 # Warp runs a CPU launch as a serial loop on the calling thread, and its ctypes call releases the GIL, so
 # launches over disjoint parts of the work can run on several threads at once. The first run of each key is
 # serial, so a module is loaded (compiled) by one thread.
-_CPU_POOL: list = []  # [(workers, ThreadPoolExecutor)], made on first use, grown on demand
+_CPU_POOL: list = []  # [(workers, pid, ThreadPoolExecutor)], made on first use, grown on demand, remade after a fork
 _CPU_WARM: set = set()
 _CPU_LOCK = threading.Lock()
 
@@ -114,13 +114,15 @@ def run_cpu_parts(key, parts: Sequence[Callable[[], None]]) -> None:
         _CPU_WARM.add(key)
         return
     with _CPU_LOCK:
+        if _CPU_POOL and _CPU_POOL[0][1] != os.getpid():
+            _CPU_POOL.clear()  # a forked child (e.g. a DataLoader worker) inherits the pool but not its threads
         if not _CPU_POOL or _CPU_POOL[0][0] < len(parts) - 1:
             if _CPU_POOL:
-                _CPU_POOL.pop()[1].shutdown(wait=False)  # its running parts finish; new ones go to the new pool
+                _CPU_POOL.pop()[2].shutdown(wait=False)  # its running parts finish; new ones go to the new pool
             workers = len(parts) - 1
             pool = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="focusgs-cpu")
-            _CPU_POOL.append((workers, pool))
-        futures = [_CPU_POOL[0][1].submit(part) for part in parts[1:]]
+            _CPU_POOL.append((workers, os.getpid(), pool))
+        futures = [_CPU_POOL[0][2].submit(part) for part in parts[1:]]
     error = None
     try:
         parts[0]()

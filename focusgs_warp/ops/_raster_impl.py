@@ -221,11 +221,7 @@ def _cutoffs(opacities: torch.Tensor) -> torch.Tensor:
 
 def _launch_groups(kernel, dtype: torch.dtype, groups: list[torch.Tensor], launch) -> None:
     """``launch(group index, wp tile list)`` for every group: concurrently on CPU (one group = one launch)."""
-    parts = [lambda i=i, g=g: launch(i, wp_view(g)) for i, g in enumerate(groups)]
-    if len(parts) == 1:
-        parts[0]()
-    else:
-        runtime.run_cpu_parts((kernel, dtype), parts)
+    runtime.run_cpu_parts((kernel, dtype), [lambda i=i, g=g: launch(i, wp_view(g)) for i, g in enumerate(groups)])
 
 
 class Composite(torch.autograd.Function):

@@ -98,3 +98,26 @@ def test_run_cpu_parts_runs_every_part_and_raises_after_all_are_done():
     with pytest.raises(ValueError, match="part failed"):
         runtime.run_cpu_parts("test-key", [ok(0), bad, ok(2)])
     assert sorted(done) == [0, 2]
+
+
+def _parts_in_child(queue):
+    done = []
+    runtime.run_cpu_parts("test-key", [lambda: done.append(0), lambda: done.append(1)])
+    queue.put(sorted(done))
+
+
+def test_run_cpu_parts_in_a_forked_child_makes_its_own_pool():
+    """A fork (a DataLoader worker) inherits the pool object but not its threads: the child must not wait on it."""
+    import multiprocessing
+
+    runtime.run_cpu_parts("test-key", [lambda: None, lambda: None])
+    runtime.run_cpu_parts("test-key", [lambda: None, lambda: None])  # warm: the pool exists now
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_parts_in_child, args=(queue,))
+    child.start()
+    child.join(timeout=60)
+    if child.is_alive():
+        child.kill()
+        pytest.fail("run_cpu_parts hung in a forked child")
+    assert child.exitcode == 0 and queue.get(timeout=5) == [0, 1]
