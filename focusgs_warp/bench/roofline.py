@@ -23,7 +23,6 @@ import collections
 import contextlib
 
 import torch
-import warp as wp
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import flop_registry
 
@@ -126,6 +125,8 @@ class Counter(TorchDispatchMode):
 
     def add_warp_launch(self, arrays) -> None:
         """A Warp launch's bytes: every array argument touched once (its FLOPs are not known here, so 0)."""
+        import warp as wp  # here, not at the top: the torch-only GPU probe imports this module without Warp
+
         moved = sum(a.size * wp.types.type_size_in_bytes(a.dtype) for a in arrays if isinstance(a, wp.array))
         seconds = moved / self.card["bytes"]
         acc = self.cost[self.stage]
@@ -158,6 +159,8 @@ def card_for_device(device: torch.device | str) -> str:
 def counting(counter: Counter):
     """Within: Warp launches, ``wp.array.numpy`` and ``torch.Tensor.tolist`` reads are counted by ``counter`` too
     (not the torch operators: enter ``counter`` itself for those; ``tolist`` reads without dispatching one)."""
+    import warp as wp
+
     launch, numpy, tolist = wp.launch, wp.array.numpy, torch.Tensor.tolist
 
     def counted_launch(kernel, *args, **kwargs):
