@@ -185,8 +185,8 @@ def main(args) -> int:
             torch.cuda.empty_cache()
     print(f"focusgs bench raster on {device_name(device)}; medians of {repeats} runs; forward stages "
           f"synchronised separately" + ("" if on_gpu else f"; CPU: Gaussian counts divided by {args.cpu_scale}"))
-    cols = ["case", "tile_test", *([] if on_gpu else ["cpu_threads"]), "gaussians", "views", "size", "intersections", *[f"{s}_ms" for s in STAGES],
-            "fwd_ms", "bwd_ms"]
+    cols = ["case", "tile_test", *([] if on_gpu else ["cpu_threads"]), "gaussians", "views", "size", "intersections",
+            *[f"{s}_ms" for s in STAGES], "fwd_ms", "bwd_ms"]
     if use_gsplat:
         cols += ["gsplat_fwd_ms", "gsplat_bwd_ms", "fwd_ratio", "bwd_ratio"]
     print_table(rows, cols)

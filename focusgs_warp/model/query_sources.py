@@ -366,6 +366,6 @@ def sample_anchors(config, recon, sample: Sample, generator) -> Anchors:
 
 __all__ = [
     "AmbiguityConfig", "Anchors", "HEAD_SOURCES", "MASKS", "MaskInputs", "QueryDraw", "QuerySource", "VOLUME_SOURCES",
-    "liftable", "liftable_manifold", "manifold_mask", "mask_head", "mask_head_loss", "oracle_error_mask", "oracle_target",
-    "query_mask", "random_mask", "rgb_edge_mask", "sample_anchors",
+    "liftable", "liftable_manifold", "manifold_mask", "mask_head", "mask_head_loss", "oracle_error_mask",
+    "oracle_target", "query_mask", "random_mask", "rgb_edge_mask", "sample_anchors",
 ]

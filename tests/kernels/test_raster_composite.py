@@ -119,7 +119,8 @@ def test_bwd_matches_torch_autograd(device, wdev):
     v3 = vec(3, wp_float(torch.float64))
     kc.raster_composite_bwd_launch(
         tiles, _all_tiles(device), wp_view(tile_last), splats, wp_view(opac), wp_view(_cutoffs(opac)),
-        wp_view(colors, v3), wp_view(bg, v3), wp_view(alpha), wp_view(last_ids), kc.raster_image(wp_view(adj[0], v3), wp_view(adj[1]), wp_view(adj[2])),
+        wp_view(colors, v3), wp_view(bg, v3), wp_view(alpha), wp_view(last_ids),
+        kc.raster_image(wp_view(adj[0], v3), wp_view(adj[1]), wp_view(adj[2])),
         kp.raster_splats(wp_view(out[0], vec(2, wp_float(torch.float64))), wp_view(out[1], v3), wp_view(out[2])),
         wp_view(out[3]), wp_view(out[4], v3))
     leaves = [t.detach().cpu().clone().requires_grad_(True) for t in (m2, conics, depths, opac, colors)]
