@@ -12,7 +12,12 @@
    logged training scalars), compare.png (novel views of test bin 0: GT | render | depth | where G_comp acts),
    and unless ``--no-weights`` the weights (fp16, weights only, with the run config) as ``weights.pt`` or,
    above 15 MiB, ``weights.pt.part00``, ``part01``, ... (``cat`` them back together). The training log stays
-   in ``--work`` unless ``--log`` copies it.
+   in ``--work`` unless ``--log`` copies it; its last lines are in summary.json (``log_tail``) either way.
+
+A ``--work`` that already holds this row's checkpoints is refused unless ``--resume`` is given: on 2026-12-21 a
+second run of a row on a warm machine failed at once (the trainer refuses such an out_dir), and the script then
+evaluated the earlier run's checkpoint and reported it as the new run's. A training exit other than 0 or 143
+(SIGTERM at the time limit) is printed and kept in the summary (``train_exit``) beside the log tail.
 """
 
 from __future__ import annotations
@@ -61,6 +66,24 @@ def export_parts(ckpt_path: str, out: str) -> list[str]:
     return parts
 
 
+def earlier_checkpoint(run_dir: str, resume: bool) -> str | None:
+    """The error message when ``run_dir`` holds checkpoints of an earlier run and ``resume`` is off, else None."""
+    from focusgs_warp.train.checkpoint import latest_checkpoint
+
+    found = latest_checkpoint(os.path.join(run_dir, "checkpoints"))
+    if found is None or resume:
+        return None
+    return (f"--work: {os.path.dirname(run_dir)!r} already holds checkpoints of this row ({found}); "
+            "pass another --work for a new run, or --resume to continue that one")
+
+
+def log_tail(path: str, lines: int = 30) -> list[str]:
+    """The last ``lines`` lines of the training log (warnings left out), for the summary that travels back."""
+    with open(path, errors="replace") as f:
+        kept = [line.rstrip("\n") for line in f if "warn" not in line.lower()]
+    return kept[-lines:]
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--row", required=True)
@@ -71,13 +94,17 @@ def main() -> int:
     p.add_argument("--bf16-check", action="store_true")
     p.add_argument("--no-weights", action="store_true", help="skip the weights export (rows that are not shipped)")
     p.add_argument("--log", action="store_true", help="copy the training log into --out")
+    p.add_argument("--resume", action="store_true", help="continue the row's run in --work (default: refuse one)")
     p.add_argument("overrides", nargs="*")
     a = p.parse_args()
     os.makedirs(a.out, exist_ok=True)
     os.makedirs(a.work, exist_ok=True)
     log = os.path.join(a.work, f"{a.row}.log")
     run_dir = os.path.join(a.work, a.row)
-    cfg = ["--row", a.row, "--scale", "gpu"]
+    refused = earlier_checkpoint(run_dir, a.resume)
+    if refused:
+        p.error(refused)
+    cfg = ["--row", a.row, "--scale", "gpu"] + (["--resume"] if a.resume else [])
     over = [f"trainer.out_dir={run_dir}", "trainer.progress_bar=false", f"data.root={a.work}/streets", *a.overrides]
     t0 = time.time()
     py = [sys.executable, "-m", "focusgs_warp.cli"]
@@ -85,13 +112,18 @@ def main() -> int:
     train_s = time.time() - t0
     from focusgs_warp.train.checkpoint import latest_checkpoint
 
+    if rc not in (0, 143):
+        print(f"gpu_train: training exited with {rc}; its log ends:", *log_tail(log, 15), sep="\n", flush=True)
     ckpt = latest_checkpoint(os.path.join(run_dir, "checkpoints"))
+    if ckpt is None:
+        print(f"gpu_train: no checkpoint in {run_dir} (training exit {rc})", file=sys.stderr)
+        return 1
     # fp32, as the GPU rows so far were scored (eval's own default is bf16 on CUDA)
     run(py + ["eval", "--checkpoint", ckpt, "--device", a.device, "--precision", "fp32",
               "--out", os.path.join(a.work, f"{a.row}_eval.json")], log)
 
     summary = {"row": a.row, "train_exit": rc, "train_seconds": train_s, "checkpoint": os.path.basename(ckpt),
-               "overrides": a.overrides}
+               "overrides": a.overrides, "log_tail": log_tail(log)}
     import torch
 
     from focusgs_warp.eval.compare import save_compare

@@ -1,0 +1,41 @@
+"""scripts/gpu_train.py refuses a --work that holds the row's earlier run (on 2026-12-21 a second run on a warm GPU
+machine failed at once, and the script reported the earlier run's checkpoint as the new one's)."""
+
+import os
+import subprocess
+import sys
+
+ROOT = os.path.join(os.path.dirname(__file__), "..", "..")
+
+
+def _earlier_run(work, row="focusgs"):
+    folder = os.path.join(work, row, "checkpoints")
+    os.makedirs(folder)
+    open(os.path.join(folder, "step_00000732.pt"), "wb").close()
+
+
+def test_an_earlier_run_is_refused_unless_resumed(load_script, tmp_path):
+    mod = load_script("gpu_train")
+    run_dir = os.path.join(tmp_path, "focusgs")
+    assert mod.earlier_checkpoint(run_dir, resume=False) is None  # nothing there yet
+    _earlier_run(tmp_path)
+    message = mod.earlier_checkpoint(run_dir, resume=False)
+    assert message.startswith("--work:") and "step_00000732.pt" in message and "--resume" in message
+    assert mod.earlier_checkpoint(run_dir, resume=True) is None
+
+
+def test_the_script_stops_before_training(tmp_path):
+    _earlier_run(tmp_path)
+    out = subprocess.run([sys.executable, "scripts/gpu_train.py", "--row", "focusgs", "--work", str(tmp_path),
+                          "--out", str(tmp_path / "out"), "--device", "cpu"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "already holds checkpoints of this row" in out.stderr
+    assert not os.path.exists(tmp_path / "focusgs.log")  # no training was started
+
+
+def test_log_tail_drops_warnings_and_keeps_the_end(load_script, tmp_path):
+    log = tmp_path / "row.log"
+    log.write_text("".join(f"line {i}\n" for i in range(50)) + "UserWarning: noise\nTraceback: the cause\n")
+    tail = load_script("gpu_train").log_tail(str(log), lines=3)
+    assert tail == ["line 48", "line 49", "Traceback: the cause"]
