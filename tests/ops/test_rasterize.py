@@ -208,12 +208,23 @@ def _render_and_grads(scene, w, h, cot, **kw):
     return out, {k: params[k].grad for k in ARGS}
 
 
+def _float32_noise(scene, w, h, cot, grads32):
+    """Per argument, 4x the largest difference between the float32 gradients ``grads32`` and the same render's
+    float64 gradients, plus 1e-7 of the largest float64 entry: what float32 summation order alone can change."""
+    _, grads64 = _render_and_grads({k: t.double() for k, t in scene.items()}, w, h, [c.double() for c in cot])
+    return {k: 4.0 * float((grads32[k].double() - grads64[k]).abs().max()) + 1e-7 * float(grads64[k].abs().max())
+            for k in ARGS}
+
+
 @pytest.mark.parametrize("make", [make_scene, _elongated_scene], ids=["random", "elongated"])
 def test_box_tile_test_renders_the_same_with_more_intersections(device, make):
     """tile_test="box" (every tile of the extent box) gives the ellipse test's rgb, depth, alpha and gradients:
     the tiles the ellipse test drops are ones where compositing skips every pixel. It makes at least as many
-    intersections per image, and strictly more in total on needle-like rotated Gaussians. Exact on CPU; on
-    CUDA the gradients' float atomics run in another order, so they get a tolerance of their own scale."""
+    intersections per image, and strictly more in total on needle-like rotated Gaussians. Exact on CPU. On CUDA
+    the gradients' float atomics run in another order, so each gradient may differ by a few times the float32
+    rounding error that the same render shows against float64 (the 1e-5-of-the-largest-entry tolerance used
+    before failed on the needle scene's quats on an H100, 2026-12-21: a rotation gradient sums large terms of
+    both signs, so its rounding error scales with the terms, not with the result)."""
     scene, w, h = make(device) if make is _elongated_scene else make(40, views=2, device=device, seed=9)
     g = torch.Generator().manual_seed(2)
     v = scene["viewmats"].shape[0]
@@ -226,9 +237,10 @@ def test_box_tile_test_renders_the_same_with_more_intersections(device, make):
     for name in ("rgb", "depth", "alpha"):
         tol = 0.0 if exact else 1e-6
         torch.testing.assert_close(getattr(box, name), getattr(ell, name), rtol=tol, atol=tol, msg=name)
+    tols = dict.fromkeys(ARGS, 0.0) if exact else _float32_noise(scene, w, h, cot, ell_grads)
     for k in ARGS:
-        tol = 0.0 if exact else 1e-5 * float(ell_grads[k].abs().max())
-        torch.testing.assert_close(box_grads[k], ell_grads[k], rtol=0.0 if exact else 1e-5, atol=tol, msg=k)
+        torch.testing.assert_close(box_grads[k], ell_grads[k], rtol=0.0, atol=tols[k],
+                                   msg=lambda m, k=k: f"{k} (atol {tols[k]:.3g}): {m}")
     assert (box.n_intersections >= ell.n_intersections).all()
     if make is _elongated_scene:
         assert box.n_intersections.sum() > 1.3 * ell.n_intersections.sum(), \
