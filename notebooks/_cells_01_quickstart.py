@@ -93,12 +93,12 @@ show_png(OUT / "inputs.png", np.concatenate([np.concatenate([to_uint8(im) for im
 ## 2. Reconstruct with FocusGS
 
 The model was rebuilt from the run config stored in the checkpoint and its weights loaded. It is the `gpu`
-scale: ResNet-18 + FPN 64, a (64, 128, 192) cross-view U-Net, 15,000 completion queries in 4 blocks, 19.3 M
-parameters. It was trained for about 10 minutes on one H200 (1,315 steps) on 32 other procedural streets
-(docs/demo_checkpoint.md).
+scale: ResNet-18 + FPN 64, a (64, 128, 192) cross-view U-Net with pixelSplat's RGB skip conv, 15,000 completion
+queries in 4 blocks and a predicted sky, 19.3 M parameters. It was trained for 7 minutes on one H100 (732 steps)
+on 32 other procedural streets (docs/demo_checkpoint.md).
 
-Expect recognisable novel views: facades with windows, lane lines, cars, trees. Edges are soft, and a car right
-beside a side camera smears. This is not the paper's quality; the point of this notebook is the pipeline.
+Expect recognisable novel views: facades with windows, lane lines, cars, trees, a blue sky. Edges are soft, and a
+car right beside a side camera smears. This is not the paper's quality; the point of this notebook is the pipeline.
 """),
     ("code", r"""
 print(f"checkpoint {Path(ASSET).name}: row {run_config.row}, step {ckpt['step']}, trained at {RESOLUTION}")
