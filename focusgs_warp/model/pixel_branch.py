@@ -51,6 +51,13 @@ HEAD_CHANNELS = {"offset": 3, "opacity": 1, "scale": 3, "rotation": 4, "rgb": 3}
 """Per-pixel head outputs in channel order (a depth channel follows when depth is predicted)."""
 
 
+def compile_backends() -> list[str]:
+    """The ``torch.compile`` backends ``PixelBranchConfig.compile`` accepts (dynamo's list, with its debugging ones)."""
+    import torch._dynamo
+
+    return sorted(set(torch._dynamo.list_backends()) | {"eager", "aot_eager"})
+
+
 @dataclass(frozen=True)
 class PixelBranchConfig:
     """Configuration of :class:`PixelBranch` (validated on construction; lists become tuples)."""
@@ -98,6 +105,12 @@ class PixelBranchConfig:
     so the per-pixel head sees the image at full resolution, not only through stride-4 features."""
     grad_checkpointing: bool = False
     """Recompute U-Net levels in backward (saves memory at 224 x 400 on GPU; training mode only)."""
+    compile: str = ""
+    """``torch.compile`` backend for the U-Net: "" runs it eagerly; "inductor" is torch.compile's default (the paper
+    preset's U-Net forward 2.0x faster in bf16 on an H100, forward + backward 1.47x, 2026-12-21; the first call
+    compiles, 36 s there; inductor on CPU needs a C++ compiler); any name of ``torch._dynamo.list_backends()`` or
+    "eager" / "aot_eager" (dynamo's debugging backends). ``nn.Module.compile`` keeps the parameter names, so
+    checkpoints load with or without it."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -126,6 +139,10 @@ class PixelBranchConfig:
                 raise ValueError(f"num_heads: {self.num_heads} does not divide attended width {w}")
         if self.depth_residual and not self.use_depth_init:
             raise ValueError("depth_residual: needs use_depth_init=True (the residual corrects the pseudo-depth)")
+        if self.compile:
+            known = compile_backends()
+            if self.compile not in known:
+                raise ValueError(f"compile: expected \"\" (eager) or one of {known}, got {self.compile!r}")
 
     def scope(self, level: int) -> AttnScope:
         """The attention scope of U-Net level ``level`` (-1 = the mid block, which uses the last level's)."""
@@ -287,6 +304,8 @@ class PixelBranch(nn.Module):
         self.ray_embed = nn.Linear(6, c)
         self.rgb_conv = nn.Conv2d(3, c, 7, padding=3) if config.rgb_skip else None
         self.unet = MultiViewUNet(c + (2 if config.use_depth_init else 0), config)
+        if config.compile:
+            self.unet.compile(backend=config.compile)  # in place: the state dict keeps its names
         w0 = config.unet_channels[0]
         out = sum(HEAD_CHANNELS.values()) + (1 if config.predicts_depth else 0)
         self.head = nn.Sequential(nn.GroupNorm(config.norm_groups, w0), nn.GELU(), nn.Conv2d(w0, out, 1))

@@ -194,6 +194,32 @@ def test_grad_checkpointing_matches_plain():
     torch.testing.assert_close(grads[0], grads[1])
 
 
+def test_compiled_unet_matches_eager_and_keeps_the_state_dict():
+    """``compile`` runs the U-Net through torch.compile (dynamo; the "aot_eager" backend needs no C++ compiler):
+    dynamo captures a graph, outputs and gradients match the eager branch, and the parameter names are the same,
+    so checkpoints move between the two."""
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    cfg = _tiny()
+    torch.manual_seed(1)
+    plain = PixelBranch(cfg)
+    compiled = PixelBranch(dataclasses.replace(cfg, compile="aot_eager"))
+    assert list(compiled.state_dict()) == list(plain.state_dict())
+    compiled.load_state_dict(plain.state_dict())
+    outs, grads = [], []
+    for model in (plain, compiled):
+        inputs = _inputs(cfg)
+        inputs["features"].requires_grad_(True)
+        out = model(**inputs).gaussians
+        out.means.square().sum().backward()
+        outs.append(out.means.detach())
+        grads.append(inputs["features"].grad)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] >= 1, "the U-Net did not go through dynamo"
+    torch.testing.assert_close(outs[1], outs[0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(grads[1], grads[0], rtol=1e-4, atol=1e-6)
+    torch._dynamo.reset()
+
+
 @pytest.mark.parametrize(
     "change, field",
     [
@@ -207,6 +233,8 @@ def test_grad_checkpointing_matches_plain():
         ({"depth_near": float("nan")}, "depth_near"),
         ({"use_depth_init": False, "depth_residual": True}, "depth_residual"),
         ({"use_depth_init": "yes"}, "use_depth_init"),
+        ({"compile": "inductr"}, "compile"),
+        ({"compile": True}, "compile"),
     ],
 )
 def test_bad_config_names_field(change, field):
