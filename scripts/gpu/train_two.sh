@@ -6,15 +6,18 @@
 # equal_steps.json. `bash scripts/gpu/train_two.sh 2500 7` trains FocusGS and the pixel baseline.
 # EXTRA_A="key=value ..." adds config overrides to ROW_A only (e.g. model.completion.attention.sampler=warp);
 # EXTRA="key=value ..." to both rows (e.g. model.pixel.rgb_skip=true).
+# Each call trains in a fresh work folder (streets generated again): a second call on a warm machine must not find
+# the first call's checkpoints (scripts/gpu_train.py refuses them; on 2026-12-21 it did not, and reported them).
 steps=${1:-2000}; minutes=${2:-7}; a=${3:-focusgs}; b=${4:-pixel_baseline}
+work=$(mktemp -d /tmp/focusgs_run.XXXX); echo "train_two: work folder $work"
 keep="trainer.checkpoint_every=100 trainer.keep_checkpoints=null"  # every 100 steps, for the equal-step eval
-python3 scripts/gpu_train.py --row $a --out $OUT/$a --minutes $minutes --bf16-check trainer.max_steps=$steps $keep ${EXTRA:-} ${EXTRA_A:-} \
-  > /tmp/$a.out 2>&1 &
-python3 scripts/gpu_train.py --row $b --out $OUT/$b --minutes $minutes --no-weights trainer.max_steps=$steps $keep ${EXTRA:-} \
-  > /tmp/$b.out 2>&1 &
+python3 scripts/gpu_train.py --row $a --work $work --out $OUT/$a --minutes $minutes --bf16-check trainer.max_steps=$steps $keep ${EXTRA:-} ${EXTRA_A:-} \
+  > $work/$a.out 2>&1 &
+python3 scripts/gpu_train.py --row $b --work $work --out $OUT/$b --minutes $minutes --no-weights trainer.max_steps=$steps $keep ${EXTRA:-} \
+  > $work/$b.out 2>&1 &
 wait
-tail -n 5 /tmp/$a.out /tmp/$b.out; tail -n 3 /tmp/focusgs_run/*.log
-python3 scripts/equal_steps.py --work /tmp/focusgs_run --rows $a,$b --out $OUT/equal_steps.json 2>&1 | grep -v -i warn | tail -n 3
+tail -n 5 $work/$a.out $work/$b.out; tail -n 3 $work/*.log
+python3 scripts/equal_steps.py --work $work --rows $a,$b --out $OUT/equal_steps.json 2>&1 | grep -v -i warn | tail -n 3
 python3 -c "
 import json
 for r in ('$a', '$b'):
