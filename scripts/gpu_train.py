@@ -12,7 +12,7 @@
    logged training scalars), compare.png (novel views of test bin 0: GT | render | depth | where G_comp acts),
    and unless ``--no-weights`` the weights (fp16, weights only, with the run config) as ``weights.pt`` or,
    above 15 MiB, ``weights.pt.part00``, ``part01``, ... (``cat`` them back together). The training log stays
-   in ``--work`` unless ``--log`` copies it; its last lines are in summary.json (``log_tail``) either way.
+   in ``--work`` unless ``--log`` copies it; its last lines before the eval are in summary.json (``train_log_tail``) either way.
 
 A ``--work`` that already holds this row's checkpoints is refused unless ``--resume`` is given: on 2026-12-21 a
 second run of a row on a warm machine failed at once (the trainer refuses such an out_dir), and the script then
@@ -112,8 +112,9 @@ def main() -> int:
     train_s = time.time() - t0
     from focusgs_warp.train.checkpoint import latest_checkpoint
 
+    train_tail = log_tail(log)  # before the eval appends to the same log
     if rc not in (0, 143):
-        print(f"gpu_train: training exited with {rc}; its log ends:", *log_tail(log, 15), sep="\n", flush=True)
+        print(f"gpu_train: training exited with {rc}; its log ends:", *train_tail[-15:], sep="\n", flush=True)
     ckpt = latest_checkpoint(os.path.join(run_dir, "checkpoints"))
     if ckpt is None:
         print(f"gpu_train: no checkpoint in {run_dir} (training exit {rc})", file=sys.stderr)
@@ -123,7 +124,7 @@ def main() -> int:
               "--out", os.path.join(a.work, f"{a.row}_eval.json")], log)
 
     summary = {"row": a.row, "train_exit": rc, "train_seconds": train_s, "checkpoint": os.path.basename(ckpt),
-               "overrides": a.overrides, "log_tail": log_tail(log)}
+               "overrides": a.overrides, "train_log_tail": train_tail}
     import torch
 
     from focusgs_warp.eval.compare import save_compare
