@@ -12,7 +12,8 @@
    logged training scalars), compare.png (novel views of test bin 0: GT | render | depth | where G_comp acts),
    and unless ``--no-weights`` the weights (fp16, weights only, with the run config) as ``weights.pt`` or,
    above 15 MiB, ``weights.pt.part00``, ``part01``, ... (``cat`` them back together). The training log stays
-   in ``--work`` unless ``--log`` copies it; its last lines before the eval are in summary.json (``train_log_tail``) either way.
+   in ``--work`` unless ``--log`` copies it; its last lines before the eval are in summary.json
+   (``train_log_tail``) either way.
 
 A ``--work`` that already holds this row's checkpoints is refused unless ``--resume`` is given: on 2026-12-21 a
 second run of a row on a warm machine failed at once (the trainer refuses such an out_dir), and the script then

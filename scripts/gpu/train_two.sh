@@ -11,10 +11,10 @@
 steps=${1:-2000}; minutes=${2:-7}; a=${3:-focusgs}; b=${4:-pixel_baseline}
 work=$(mktemp -d /tmp/focusgs_run.XXXX); echo "train_two: work folder $work"
 keep="trainer.checkpoint_every=100 trainer.keep_checkpoints=null"  # every 100 steps, for the equal-step eval
-python3 scripts/gpu_train.py --row $a --work $work --out $OUT/$a --minutes $minutes --bf16-check trainer.max_steps=$steps $keep ${EXTRA:-} ${EXTRA_A:-} \
-  > $work/$a.out 2>&1 &
-python3 scripts/gpu_train.py --row $b --work $work --out $OUT/$b --minutes $minutes --no-weights trainer.max_steps=$steps $keep ${EXTRA:-} \
-  > $work/$b.out 2>&1 &
+python3 scripts/gpu_train.py --row $a --work $work --out $OUT/$a --minutes $minutes --bf16-check \
+  trainer.max_steps=$steps $keep ${EXTRA:-} ${EXTRA_A:-} > $work/$a.out 2>&1 &
+python3 scripts/gpu_train.py --row $b --work $work --out $OUT/$b --minutes $minutes --no-weights \
+  trainer.max_steps=$steps $keep ${EXTRA:-} > $work/$b.out 2>&1 &
 wait
 tail -n 5 $work/$a.out $work/$b.out; tail -n 3 $work/*.log
 python3 scripts/equal_steps.py --work $work --rows $a,$b --out $OUT/equal_steps.json 2>&1 | grep -v -i warn | tail -n 3
