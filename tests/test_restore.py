@@ -35,6 +35,24 @@ def test_a_checkpoint_with_the_old_config_layout_loads(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), model.state_dict().values()))
 
 
+def test_a_compiled_run_is_restored_eager_unless_asked(tmp_path):
+    """``model.pixel.compile`` of the run is not inherited: the model comes back eager (or with the backend asked
+    for), its weights the same either way."""
+    cfg = run_preset("pixel_baseline", "tiny")
+    torch.manual_seed(0)
+    model = FocusGS(cfg.model)
+    config = to_dict(cfg)
+    config["model"]["pixel"]["compile"] = "aot_eager"
+    path = tmp_path / "compiled.pt"
+    torch.save({"format": FORMAT, "step": 1, "model": model.state_dict(), "config": config}, path)
+    eager, eager_cfg, _ = model_from_checkpoint(str(path))
+    assert eager_cfg.model.pixel.compile == "" and eager_cfg.model == cfg.model
+    assert not hasattr(eager.pixel.unet, "_compiled_call_impl") or eager.pixel.unet._compiled_call_impl is None
+    again, again_cfg, _ = model_from_checkpoint(str(path), compile="aot_eager")
+    assert again_cfg.model.pixel.compile == "aot_eager" and again.pixel.unet._compiled_call_impl is not None
+    assert all(torch.equal(a, b) for a, b in zip(again.state_dict().values(), model.state_dict().values()))
+
+
 def test_restoring_imports_no_training_loop():
     """Loading a checkpoint needs the run config, not the trainer (a fresh interpreter checks the imports)."""
     code = ("import sys, focusgs_warp.restore; "
