@@ -1,12 +1,11 @@
 # Issue 13 measurements on one GPU (after `. scripts/gpu/env.sh`); JSON under $OUT, tables on stdout.
 # Each command has its own time limit so a slow one cannot take the rest of the call with it (~8 min in all).
 # The eager bf16 stage table with Omni-like, the eager train step, the CDF draw and a profile ran on an H100 on
-# 2026-12-21 (docs/results/gpu_h100_2026-12-21/); this call re-runs the eager table as the baseline on the same card
-# and measures the U-Net under torch.compile (model.pixel.compile=inductor; the first calls compile, ~40 s each
-# shape, so the warm-ups are raised), inference and the batch-2 train step.
-b() { timeout "$1" python3 -m focusgs_warp.cli bench model "${@:2}" 2>&1 | grep -v -i warn | tail -8; }
-b 100 --rows pixel_baseline,focusgs --precision bf16 --repeats 5 --out $OUT/model_paper.json
-b 200 --rows pixel_baseline,focusgs --precision bf16 --repeats 5 --warmup 3 --set pixel.compile=inductor \
+# 2026-12-21 (docs/results/gpu_h100_2026-12-21/); this call re-runs the eager rows as the baseline on the same card
+# and measures them with the U-Net under torch.compile (model.pixel.compile=inductor), inference and the batch-2
+# train step. The first calls of each shape compile (~40 s each on the H100), so the warm-ups are raised.
+# The same at the gpu scale (what the training calls would gain): scripts/gpu/bench_compile_gpu_scale.sh.
+b() { timeout "$1" python3 -m focusgs_warp.cli bench model "${@:2}" 2>&1 | grep -v -i warn | tail -6; }
+b 150 --rows pixel_baseline,focusgs --precision bf16 --repeats 5 --train-step --out $OUT/model_paper.json
+b 360 --rows pixel_baseline,focusgs --precision bf16 --repeats 5 --warmup 3 --train-step --set pixel.compile=inductor \
   --tag compile --out $OUT/model_paper_compile.json
-b 240 --rows focusgs --precision bf16 --repeats 3 --warmup 3 --train-step --set pixel.compile=inductor \
-  --tag compile --out $OUT/model_paper_train_bf16_compile.json
