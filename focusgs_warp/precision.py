@@ -23,12 +23,14 @@ class Precision(str, Enum):
     BF16 = "bf16"  # bfloat16 autocast of the networks, TF32 matmuls, no loss scaling
 
 
-def check_precision(precision: Precision | str, *, name: str = "precision") -> Precision:
-    """``precision`` as a :class:`Precision` (a command-line string is accepted); other values are a ValueError."""
+def check_precision(precision: Precision | str, *, name: str = "precision", expected: str = "") -> Precision:
+    """``precision`` as a :class:`Precision` (a command-line string is accepted); other values are a ValueError.
+    ``expected`` prefixes the accepted names in the message (``resolve_precision`` adds "auto")."""
     try:
         return Precision(precision)
     except ValueError:
-        raise ValueError(f"{name}: expected one of {[p.value for p in Precision]}, got {precision!r}") from None
+        names = [p.value for p in Precision]
+        raise ValueError(f"{name}: expected {expected}one of {names}, got {precision!r}") from None
 
 
 AUTO = "auto"
@@ -41,11 +43,7 @@ def resolve_precision(precision: Precision | str, device: torch.device | str, *,
     CPU), fp32 on CPU, where bf16 autocast is slower than float32."""
     if precision == AUTO:
         return Precision.BF16 if torch.device(device).type == "cuda" else Precision.FP32
-    try:
-        return Precision(precision)
-    except ValueError:
-        names = [p.value for p in Precision]
-        raise ValueError(f"{name}: expected {AUTO!r} or one of {names}, got {precision!r}") from None
+    return check_precision(precision, name=name, expected=f"{AUTO!r} or ")
 
 
 def add_precision_argument(parser) -> None:
