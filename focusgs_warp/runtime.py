@@ -12,6 +12,7 @@ import contextlib
 import os
 import threading
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import torch
 
@@ -81,9 +82,28 @@ def stream_scope(device: torch.device | str):
 # Warp runs a CPU launch as a serial loop on the calling thread, and its ctypes call releases the GIL, so
 # launches over disjoint parts of the work can run on several threads at once. The first run of each key is
 # serial, so a module is loaded (compiled) by one thread.
-_CPU_POOL: list = []  # [(workers, pid, ThreadPoolExecutor)], made on first use, grown on demand, remade after a fork
+class _Pool(NamedTuple):
+    workers: int
+    pid: int  # the process that made it: a forked child (e.g. a DataLoader worker) inherits it but not its threads
+    executor: concurrent.futures.ThreadPoolExecutor
+
+
+_CPU_POOL: _Pool | None = None  # made on first use, grown on demand, remade after a fork
 _CPU_WARM: set = set()
 _CPU_LOCK = threading.Lock()
+
+
+def _cpu_pool(workers: int) -> concurrent.futures.ThreadPoolExecutor:
+    """The shared pool, with at least ``workers`` threads, of this process (call with ``_CPU_LOCK`` held)."""
+    global _CPU_POOL
+    if _CPU_POOL is not None and _CPU_POOL.pid != os.getpid():
+        _CPU_POOL = None
+    if _CPU_POOL is None or _CPU_POOL.workers < workers:
+        if _CPU_POOL is not None:
+            _CPU_POOL.executor.shutdown(wait=False)  # its running parts finish; new ones go to the new pool
+        _CPU_POOL = _Pool(workers, os.getpid(),
+                          concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="focusgs-cpu"))
+    return _CPU_POOL.executor
 
 
 def cpu_launch_threads() -> int:
@@ -114,15 +134,8 @@ def run_cpu_parts(key, parts: Sequence[Callable[[], None]]) -> None:
         _CPU_WARM.add(key)
         return
     with _CPU_LOCK:
-        if _CPU_POOL and _CPU_POOL[0][1] != os.getpid():
-            _CPU_POOL.clear()  # a forked child (e.g. a DataLoader worker) inherits the pool but not its threads
-        if not _CPU_POOL or _CPU_POOL[0][0] < len(parts) - 1:
-            if _CPU_POOL:
-                _CPU_POOL.pop()[2].shutdown(wait=False)  # its running parts finish; new ones go to the new pool
-            workers = len(parts) - 1
-            pool = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="focusgs-cpu")
-            _CPU_POOL.append((workers, os.getpid(), pool))
-        futures = [_CPU_POOL[0][2].submit(part) for part in parts[1:]]
+        pool = _cpu_pool(len(parts) - 1)
+        futures = [pool.submit(part) for part in parts[1:]]
     error = None
     try:
         parts[0]()
