@@ -179,6 +179,12 @@ def _weighted_segments(device):
     return make_segments(p0, p1, device), lengths
 
 
+def _warp_cpu_available() -> bool:
+    import warp as wp
+
+    return wp.is_cpu_available()
+
+
 @pytest.mark.parametrize("weighting", ["length", "pixel"])
 def test_race_follows_the_weights_with_uniform_positions(device, weighting):
     """draw="race": exactly N_q points on their segments; counts pass a chi-square test against the weighting's
@@ -197,7 +203,9 @@ def test_race_follows_the_weights_with_uniform_positions(device, weighting):
     assert ((counts - wrong) ** 2 / wrong).sum() > CHI2_999[4]
     t_counts = np.histogram(out.t.cpu().numpy(), bins=10, range=(0.0, 1.0))[0]
     assert ((t_counts - n / 10) ** 2 / (n / 10)).sum() < CHI2_999[9]
-    if device.type == "cuda":  # the same hashes on every device; arrival times to float64 rounding of log
+    # The same hashes on every device; arrival times to float64 rounding of log. The CPU reference needs Warp's CPU
+    # compiler, which the GPU machines' staged Warp lacks (2026-12-21: both CUDA cases failed on it, not on a draw).
+    if device.type == "cuda" and _warp_cpu_available():
         ref = sample_queries(make_segments(seg.p0.cpu(), seg.p1.cpu(), "cpu"), n, weighting=weighting, draw="race",
                              generator=torch.Generator().manual_seed(11))
         assert torch.equal(out.segment_index.cpu(), ref.segment_index)
