@@ -4,9 +4,11 @@ An *image* is one (view, Gaussian range) combination: rendering G_base U G_comp 
 V views is 2V images over one set of projected pairs, with no concatenation copies. Image ``i`` uses
 view ``image_view[i]`` and the Gaussians ``[image_range[i].x, image_range[i].y)``.
 
-Key layout (int64, sorted over ``32 + tile_bits + image_bits`` bits):
+Key layout (int64, sorted over ``32 + tile_bits + image_bits`` bits, ``image_bits = bit_length(n_images + 1)``):
 ``image << (tile_bits + 32) | tile << 32 | float32_bits(depth)``; depths are >= near_plane > 0, so
-their IEEE bits sort like the numbers. The sort is stable: equal depths keep pair order.
+their IEEE bits sort like the numbers. The sort is stable: equal depths keep pair order. A slot that the emit
+kernel's tile loop leaves short of its count holds the past-the-end key (image ``n_images``), which sorts last and
+gets no tile run.
 
 Tile test (AccuTile-style, Speedy-Splat): a Gaussian goes to a tile of its extent box only when its
 ellipse at the compositing cut-off (``0.5 d^T conic d <= ln(255 o)``, i.e. alpha >= 1/255) reaches the
@@ -145,6 +147,13 @@ def raster_bin_count(
     counts[tid] = count
 
 
+@wp.func
+def raster_past_end_key(grid: RasterGrid) -> wp.int64:
+    """The key of slot ``n_images << tile_bits``, one past every tile: it sorts after all real keys (the sort keeps
+    ``bit_length(n_images + 1)`` image bits) and raster_bin_ranges gives it no run."""
+    return wp.int64(grid.n_images) << wp.int64(grid.tile_bits + 32)
+
+
 @wp.kernel
 def raster_bin_emit(
     grid: RasterGrid,
@@ -158,7 +167,8 @@ def raster_bin_emit(
     keys: wp.array(dtype=wp.int64),
     pair_ids: wp.array(dtype=int),
 ):
-    """Write each (image, Gaussian)'s ``counts`` keys and pair ids from ``offsets`` on."""
+    """Write each (image, Gaussian)'s ``counts`` keys and pair ids from ``offsets`` on; slots the tile loop leaves
+    empty get the past-the-end key (``raster_past_end_key``)."""
     tid = wp.tid()
     if counts[tid] == 0:
         return
@@ -171,8 +181,10 @@ def raster_bin_emit(
     dbits = raster_float_bits(wp.float32(splats.depths[pair]))
     head = wp.int64(img) << wp.int64(grid.tile_bits + 32)
     j = offsets[tid]
-    # This pair's slots end at `end`. The tests below repeat raster_bin_count's and fill them exactly; the bound
-    # only keeps a disagreement between the two kernels from writing into the next pair's slots or past the array.
+    # This pair's slots end at `end`. The tests below repeat raster_bin_count's and fill them exactly, but the two
+    # kernels are compiled apart (CUDA may contract the same float expression differently in each): the bound keeps
+    # a disagreement from writing into the next pair's slots, and the fill after the loop keeps a slot the loop
+    # left short from holding an uninitialised key (a garbage slot index for raster_bin_ranges to write through).
     end = j + counts[tid]
     for ty in range(b[2], b[3] + 1):
         for tx in range(b[0], b[1] + 1):
@@ -183,6 +195,19 @@ def raster_bin_emit(
             keys[j] = head | (wp.int64(ty * grid.tiles_x + tx) << wp.int64(32)) | dbits
             pair_ids[j] = pair
             j += 1
+    while j < end:
+        keys[j] = raster_past_end_key(grid)
+        pair_ids[j] = pair
+        j += 1
+
+
+@wp.func
+def raster_key_slot(key: wp.int64, n_slots: int) -> int:
+    """The (image, tile) slot of a sorted key, or -1 when it lies outside ``[0, n_slots)``."""
+    slot = key >> wp.int64(32)
+    if slot < wp.int64(0) or slot >= wp.int64(n_slots):
+        return -1
+    return int(slot)
 
 
 @wp.kernel
@@ -193,17 +218,22 @@ def raster_bin_ranges(
     tile_start: wp.array(dtype=int),
     tile_end: wp.array(dtype=int),
 ):
-    """Start/end of each (image, tile)'s run in the sorted keys; slots are ``image << tile_bits | tile``."""
+    """Start/end of each (image, tile)'s run in the sorted keys; slots are ``image << tile_bits | tile``. A key
+    outside the slot arrays (the past-the-end key of raster_bin_emit) gets no run, and nothing is written for it."""
     j = wp.tid()
-    cur = int(keys[j] >> wp.int64(32))
+    n_slots = tile_start.shape[0]
+    cur = raster_key_slot(keys[j], n_slots)
     if j == 0:
-        tile_start[cur] = 0
+        if cur >= 0:
+            tile_start[cur] = 0
     else:
-        prev = int(keys[j - 1] >> wp.int64(32))
+        prev = raster_key_slot(keys[j - 1], n_slots)
         if prev != cur:
-            tile_end[prev] = j
-            tile_start[cur] = j
-    if j == n_isect - 1:
+            if prev >= 0:
+                tile_end[prev] = j
+            if cur >= 0:
+                tile_start[cur] = j
+    if j == n_isect - 1 and cur >= 0:
         tile_end[cur] = n_isect
 
 

@@ -129,7 +129,7 @@ def bin_tiles(means2d, conics, opacities, extents, depths, image_view, image_ran
 
     n_images = image_view.shape[0]
     grid = kb.raster_grid(n_images=n_images, n_gaussians=n, width=width, height=height, ellipse_test=ellipse_test)
-    image_bits = kb.bit_length(n_images)
+    image_bits = kb.bit_length(n_images + 1)  # image n_images is the past-the-end key (raster_past_end_key)
     if grid.tile_bits + image_bits > 31:
         raise ValueError(f"too many images x tiles for the 64-bit sort key: {n_images} images, "
                          f"{grid.tiles_per_image} tiles")

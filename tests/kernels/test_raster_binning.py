@@ -222,6 +222,50 @@ def test_emit_writes_no_more_than_its_counts(device, wdev):
         assert ids[j] == p and (keys[j] >> 32) & ((1 << grid.tile_bits) - 1) == ty * 3 + tx
 
 
+def test_emit_fills_slots_its_tiles_leave_short_with_a_key_past_every_tile(device, wdev):
+    """Counts above the true tile count (the other count/emit disagreement): the slots the tile loop leaves empty get
+    the past-the-end key, so after the sort every tile still lists exactly its pairs, the extra slots sort last and
+    get no run, and the ranges write nothing outside the slot arrays (2026-12-21: on an H200 the Omni-like row died
+    of an illegal memory access; uninitialised keys here would index the slot arrays at random)."""
+    n = 12
+    m2, conics, opac, ext, depth = _splats(1, n, device)
+    image_view = torch.zeros(1, dtype=torch.int32, device=device)
+    image_range = torch.tensor([[0, n]], dtype=torch.int32, device=device)
+    grid = kb.raster_grid(n_images=1, n_gaussians=n, width=W, height=H, ellipse_test=False)
+    splats, ext_wp, counts = _count(grid, m2, conics, opac, ext, depth, image_view, image_range, device)
+    extra = torch.arange(n, device=device, dtype=torch.int32) % 3  # 0, 1 or 2 slots too many per pair
+    long = counts + extra
+    offsets = torch.cumsum(long, 0, dtype=torch.int32) - long
+    n_long = int(long.sum())
+    # garbage where the fill must write: a key of slot 2^20 and pair id -1
+    keys = torch.full((2 * n_long,), 1 << 20 + 32, dtype=torch.int64, device=device)
+    ids = torch.full((2 * n_long,), -1, dtype=torch.int32, device=device)
+    keys_wp, ids_wp = wp_view(keys), wp_view(ids)
+    kb.raster_bin_emit_launch(grid, splats, ext_wp, wp_view(opac), wp_view(image_view), wp_view(long),
+                              wp_view(offsets), keys_wp, ids_wp)
+    kb.raster_bin_sort(keys_wp, ids_wp, n_long, end_bit=32 + grid.tile_bits + kb.bit_length(2))
+    n_slots = 1 << grid.tile_bits
+    guard = 5  # the slot arrays are views of the first n_slots entries; the guard after them must stay -7
+    start = torch.full((n_slots + guard,), -7, dtype=torch.int32, device=device)
+    end = torch.full((n_slots + guard,), -7, dtype=torch.int32, device=device)
+    start[:n_slots], end[:n_slots] = 0, 0
+    kb.raster_bin_ranges_launch(keys_wp, n_long, wp_view(start[:n_slots]), wp_view(end[:n_slots]))
+    keys, ids = keys[:n_long].cpu().tolist(), ids[:n_long].cpu().tolist()
+    start, end = start.cpu().tolist(), end.cpu().tolist()
+    assert start[n_slots:] == [-7] * guard and end[n_slots:] == [-7] * guard
+    n_extra = int(extra.sum())
+    past = 1 << grid.tile_bits + 32  # image 1 of a one-image grid
+    assert keys[n_long - n_extra:] == [past] * n_extra, "the extra slots hold the past-the-end key and sort last"
+    assert sorted(ids[n_long - n_extra:]) == sorted(p for p in range(n) for _ in range(int(extra[p])))
+    assert max(end) == n_long - n_extra, "no tile's run reaches the extra slots"
+    m2n, cn, on, extn, dn = _numpy(m2, conics, opac, ext, depth)
+    for ty in range(2):
+        for tx in range(3):
+            mine = [p for p in range(n) if (ty, tx) in _box_tiles(m2n[p], extn[p])]
+            slot = ty * 3 + tx
+            assert ids[start[slot]:end[slot]] == sorted(mine, key=lambda p: (dn[p], p))
+
+
 def test_ranges_of_hand_made_keys(device, wdev):
     """Slots 0, 2, 5 own runs [0, 2), [2, 3), [3, 6); untouched slots keep their (zero) contents."""
     slots = np.array([0, 0, 2, 5, 5, 5], dtype=np.int64)
@@ -231,3 +275,16 @@ def test_ranges_of_hand_made_keys(device, wdev):
     kb.raster_bin_ranges_launch(wp_view(keys), 6, wp_view(start), wp_view(end))
     assert start.cpu().tolist() == [0, 0, 2, 0, 0, 3, 0, 0]
     assert end.cpu().tolist() == [2, 0, 3, 0, 0, 6, 0, 0]
+
+
+def test_ranges_skip_keys_outside_the_slot_arrays(device, wdev):
+    """A negative key and keys of slots 8 and 2^30 (past the 8 slots) get no run and write nothing outside the
+    arrays; the runs around them are kept: [1, 3) for slot 1, [3, 4) for slot 7."""
+    slots = np.array([-1, 1, 1, 7, 8, 1 << 30], dtype=np.int64)
+    keys = torch.from_numpy(slots << 32).to(device)
+    start = torch.full((12,), -7, dtype=torch.int32, device=device)
+    end = torch.full((12,), -7, dtype=torch.int32, device=device)
+    start[:8], end[:8] = 0, 0
+    kb.raster_bin_ranges_launch(wp_view(keys), 6, wp_view(start[:8]), wp_view(end[:8]))
+    assert start.cpu().tolist() == [0, 1, 0, 0, 0, 0, 0, 3] + [-7] * 4
+    assert end.cpu().tolist() == [0, 3, 0, 0, 0, 0, 0, 4] + [-7] * 4
