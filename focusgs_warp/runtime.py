@@ -19,8 +19,24 @@ import torch
 _initialised = False
 
 
+DEBUG_ENV = "FOCUSGS_WARP_DEBUG"
+
+
+def debug_requested() -> bool:
+    """Whether ``$FOCUSGS_WARP_DEBUG`` asks for Warp's debug build ("1"; unset, "" or "0": no)."""
+    value = os.environ.get(DEBUG_ENV, "")
+    if value not in ("", "0", "1"):
+        raise ValueError(f"{DEBUG_ENV}: expected 0 or 1, got {value!r}")
+    return value == "1"
+
+
 def init() -> None:
-    """Initialise Warp once per process (warnings only; kernel cache from ``WARP_CACHE_PATH`` if set)."""
+    """Initialise Warp once per process (warnings only; kernel cache from ``WARP_CACHE_PATH`` if set).
+
+    With ``FOCUSGS_WARP_DEBUG=1`` every kernel is compiled in Warp's debug mode (an array access outside its shape
+    raises an assertion, on CPU and CUDA) and CUDA launches are verified (``wp.config.verify_cuda``: a
+    synchronisation after each launch, so a CUDA error names the kernel that caused it). Much slower; for finding
+    a crash, not for timing."""
     global _initialised
     if _initialised:
         return
@@ -30,6 +46,9 @@ def init() -> None:
     cache = os.environ.get("WARP_CACHE_PATH")
     if cache:
         wp.config.kernel_cache_dir = cache
+    if debug_requested():
+        wp.config.mode = "debug"
+        wp.config.verify_cuda = True
     wp.init()
     _initialised = True
 

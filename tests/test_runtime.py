@@ -45,3 +45,50 @@ def test_stream_scope_on_cuda_wraps_each_torch_stream_once_and_runs_on_it():
     torch.cuda.current_stream().wait_stream(side)
     torch.testing.assert_close(out, expected.repeat(8, 1, 1))
     assert runtime._warp_stream(torch.device("cuda")).cuda_stream == torch.cuda.current_stream().cuda_stream
+
+
+_OOB_SCRIPT = """
+import torch, warp as wp
+from focusgs_warp import runtime
+runtime.init()
+print("mode", wp.config.mode, "verify_cuda", wp.config.verify_cuda, flush=True)
+
+@wp.kernel
+def read_past_end(a: wp.array(dtype=float), out: wp.array(dtype=float)):
+    out[0] = a[wp.tid() + 4]
+
+a, out = wp.zeros(4, dtype=float, device="cpu"), wp.zeros(1, dtype=float, device="cpu")
+wp.launch(read_past_end, dim=1, inputs=[a], outputs=[out], device="cpu")
+wp.synchronize()
+print("no assertion", flush=True)
+"""
+
+
+def _run_with_debug_env(value, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "read_past_end.py"  # Warp reads kernel source from a file, not from `python -c`
+    script.write_text(_OOB_SCRIPT)
+    env = dict(os.environ, FOCUSGS_WARP_DEBUG=value, WARP_CACHE_PATH=str(tmp_path / "cache"))
+    return subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_debug_env_compiles_bounds_checked_kernels(tmp_path):
+    """FOCUSGS_WARP_DEBUG=1: Warp's debug mode and verified CUDA launches; an out-of-bounds read then stops the
+    process at the access instead of reading past the array."""
+    run = _run_with_debug_env("1", tmp_path)
+    assert "mode debug verify_cuda True" in run.stdout, run.stdout + run.stderr
+    assert run.returncode != 0 and "no assertion" not in run.stdout, run.stdout + run.stderr
+    assert "Assertion failed: 'i >= -arr.shape[0] && i < arr.shape[0]'" in run.stdout + run.stderr, run.stderr
+
+
+def test_debug_env_rejects_other_values(monkeypatch):
+    from focusgs_warp import runtime
+
+    monkeypatch.setenv("FOCUSGS_WARP_DEBUG", "yes")
+    with pytest.raises(ValueError, match="FOCUSGS_WARP_DEBUG: expected 0 or 1, got 'yes'"):
+        runtime.debug_requested()
+    monkeypatch.setenv("FOCUSGS_WARP_DEBUG", "0")
+    assert not runtime.debug_requested()
