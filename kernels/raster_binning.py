@@ -12,9 +12,12 @@ gets no tile run.
 
 Tile test (AccuTile-style, Speedy-Splat): a Gaussian goes to a tile of its extent box only when its
 ellipse at the compositing cut-off (``0.5 d^T conic d <= ln(255 o)``, i.e. alpha >= 1/255) reaches the
-rectangle of the tile's pixel centres: the exact minimum of the quadratic form over that rectangle is
-compared with the level (plus a relative margin of ``LEVEL_MARGIN`` for rounding), so a skipped tile is one
-where compositing would have skipped every pixel anyway. Images are unchanged; only the pairs drop.
+rectangle of the tile's pixel centres (the level plus a relative margin of ``LEVEL_MARGIN`` for rounding), so a
+skipped tile is one where compositing would have skipped every pixel anyway. The test is exact and costs one
+interval per tile row: the x span of the ellipse cut by the row's strip of pixel centres (``raster_row_span``,
+closed form), then two comparisons per tile. Until 2026-12-21 it minimised the quadratic form over each tile's
+rectangle (four clamped side minima per tile), which made binning 1.25x to 2.7x slower than the plain box on an
+H200. Images are unchanged; only the pairs drop.
 ``RasterGrid.ellipse_test = 0`` turns the test off: every tile of the extent box gets the Gaussian (gsplat
 1.x), so the two can be timed against each other in one build.
 
@@ -27,7 +30,7 @@ from typing import Any
 import warp as wp
 
 from focusgs_warp.kernels.generic import fill_struct, overload_floats, vec
-from focusgs_warp.kernels.raster_project import RasterSplats, raster_cutoff_level, raster_pair_index, raster_sigma
+from focusgs_warp.kernels.raster_project import RasterSplats, raster_cutoff_level, raster_pair_index
 
 wp.set_module_options({"enable_backward": False})
 
@@ -92,20 +95,43 @@ def raster_tile_box(m: Any, e: Any, width: int, height: int) -> wp.vec4i:
 
 
 @wp.func
-def raster_tile_reached(m: Any, c: Any, level: Any, tx: int, ty: int, width: int, height: int) -> bool:
-    """Whether ``min 0.5 d^T c d`` over the tile's pixel centres' rectangle (d = m - p) is <= ``level``."""
-    x0 = type(level)(tx * TILE) + type(level)(0.5)
-    y0 = type(level)(ty * TILE) + type(level)(0.5)
-    x1 = type(level)(wp.min(tx * TILE + TILE, width) - 1) + type(level)(0.5)
-    y1 = type(level)(wp.min(ty * TILE + TILE, height) - 1) + type(level)(0.5)
-    if m[0] >= x0 and m[0] <= x1 and m[1] >= y0 and m[1] <= y1:
-        return True
-    # outside the rectangle the convex form's minimum lies on its border: minimise along each side
-    best = raster_sigma(c, m[0] - x0, wp.clamp(-c[1] * (m[0] - x0) / c[2], m[1] - y1, m[1] - y0))
-    best = wp.min(best, raster_sigma(c, m[0] - x1, wp.clamp(-c[1] * (m[0] - x1) / c[2], m[1] - y1, m[1] - y0)))
-    best = wp.min(best, raster_sigma(c, wp.clamp(-c[1] * (m[1] - y0) / c[0], m[0] - x1, m[0] - x0), m[1] - y0))
-    best = wp.min(best, raster_sigma(c, wp.clamp(-c[1] * (m[1] - y1) / c[0], m[0] - x1, m[0] - x0), m[1] - y1))
-    return best <= level
+def raster_row_span(m: Any, c: Any, level: Any, ty: int, height: int):
+    """The x range ``(xa, xb)`` of pixel centres p whose row lies in tile row ``ty`` (its centres' y range) and
+    with ``0.5 d^T c d <= level`` (d = m - p): the projection onto x of the ellipse cut by the row's strip, one
+    interval because both are convex. ``xa > xb`` when the strip misses the ellipse; the whole line when the conic
+    is not positive definite in this precision (no tile dropped).
+
+    At a fixed offset dy the ellipse spans dx in ``(-b dy -/+ sqrt(2 a L - det dy^2)) / a`` (conic (a, b, c),
+    det = a c - b^2, L = level). The upper end is concave in dy with its maximum at ``dy = -b sqrt(2 L / (det c))``,
+    the lower end convex with its minimum at the opposite dy, so each end over the strip is at that dy clamped to
+    the strip (itself clamped to the ellipse's dy range |dy| <= sqrt(2 a L / det))."""
+    big = type(level)(1.0e30)
+    a = c[0]
+    b = c[1]
+    cc = c[2]
+    det = a * cc - b * b
+    if not (det > type(level)(0.0) and a > type(level)(0.0) and cc > type(level)(0.0)):
+        return wp.vector(-big, big)
+    two_l = type(level)(2.0) * level
+    reach = wp.sqrt(two_l * a / det)
+    lo = wp.max(m[1] - (type(level)(wp.min(ty * TILE + TILE, height) - 1) + type(level)(0.5)), -reach)
+    hi = wp.min(m[1] - (type(level)(ty * TILE) + type(level)(0.5)), reach)
+    if lo > hi:
+        return wp.vector(big, -big)
+    k = wp.sqrt(two_l / (det * cc))
+    up = wp.clamp(-b * k, lo, hi)
+    down = wp.clamp(b * k, lo, hi)
+    dx_max = (-b * up + wp.sqrt(wp.max(two_l * a - det * up * up, type(level)(0.0)))) / a
+    dx_min = (-b * down - wp.sqrt(wp.max(two_l * a - det * down * down, type(level)(0.0)))) / a
+    return wp.vector(m[0] - dx_max, m[0] - dx_min)
+
+
+@wp.func
+def raster_span_reaches(span: Any, tx: int, width: int) -> bool:
+    """Whether tile column ``tx``'s pixel centres' x range meets the row's span (raster_row_span)."""
+    x0 = type(span[0])(tx * TILE) + type(span[0])(0.5)
+    x1 = type(span[0])(wp.min(tx * TILE + TILE, width) - 1) + type(span[0])(0.5)
+    return span[0] <= x1 and span[1] >= x0
 
 
 @wp.func
@@ -141,8 +167,9 @@ def raster_bin_count(
     level = raster_binning_level(opacities[n])
     count = int(0)
     for ty in range(b[2], b[3] + 1):
+        span = raster_row_span(m, c, level, ty, grid.height)
         for tx in range(b[0], b[1] + 1):
-            if grid.ellipse_test == 0 or raster_tile_reached(m, c, level, tx, ty, grid.width, grid.height):
+            if grid.ellipse_test == 0 or raster_span_reaches(span, tx, grid.width):
                 count += 1
     counts[tid] = count
 
@@ -187,8 +214,9 @@ def raster_bin_emit(
     # left short from holding an uninitialised key (a garbage slot index for raster_bin_ranges to write through).
     end = j + counts[tid]
     for ty in range(b[2], b[3] + 1):
+        span = raster_row_span(m, c, level, ty, grid.height)
         for tx in range(b[0], b[1] + 1):
-            if grid.ellipse_test != 0 and not raster_tile_reached(m, c, level, tx, ty, grid.width, grid.height):
+            if grid.ellipse_test != 0 and not raster_span_reaches(span, tx, grid.width):
                 continue
             if j == end:
                 return

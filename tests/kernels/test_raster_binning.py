@@ -38,12 +38,12 @@ def _splats(n_views, n, device, dtype=torch.float32):
     return [t.to(dtype=dtype, device=device) for t in (m2, conics, opac, ext, depth)]
 
 
-def _box_tiles(m, e):
+def _box_tiles(m, e, w=W, h=H):
     """Tiles holding a pixel whose centre lies in the box [m - e, m + e] (empty when e <= 0)."""
     if e[0] <= 0:
         return set()
-    xs = np.arange(W) + 0.5
-    ys = np.arange(H) + 0.5
+    xs = np.arange(w) + 0.5
+    ys = np.arange(h) + 0.5
     inx = xs[(xs >= m[0] - e[0]) & (xs <= m[0] + e[0])] - 0.5
     iny = ys[(ys >= m[1] - e[1]) & (ys <= m[1] + e[1])] - 0.5
     return {(int(y) // kb.TILE, int(x) // kb.TILE) for y in iny for x in inx}
@@ -69,21 +69,21 @@ def _rect_min(m, c, x0, x1, y0, y1):
     return min(cands)
 
 
-def _ref_tiles(m, c, o, e):
+def _ref_tiles(m, c, o, e, w=W, h=H):
     """The box's tiles whose pixel-centre rectangle the ellipse at the cut-off reaches (kernel's margin)."""
     level = np.log(255 * o) * (1 + kb.LEVEL_MARGIN) + kb.LEVEL_MARGIN
     out = set()
-    for ty, tx in _box_tiles(m, e):
+    for ty, tx in _box_tiles(m, e, w, h):
         x0, y0 = tx * kb.TILE + 0.5, ty * kb.TILE + 0.5
-        x1, y1 = min(tx * kb.TILE + kb.TILE, W) - 0.5, min(ty * kb.TILE + kb.TILE, H) - 0.5
+        x1, y1 = min(tx * kb.TILE + kb.TILE, w) - 0.5, min(ty * kb.TILE + kb.TILE, h) - 0.5
         if _rect_min(m, c, x0, x1, y0, y1) <= level:
             out.add((ty, tx))
     return out
 
 
-def _composited_tiles(m, c, o, e):
+def _composited_tiles(m, c, o, e, w=W, h=H):
     """Tiles with a pixel centre that compositing would draw (in the box, alpha = o exp(-sigma) >= 1/255)."""
-    xs, ys = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    xs, ys = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     dx, dy = m[0] - xs, m[1] - ys
     sigma = 0.5 * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy
     drawn = (o * np.exp(-sigma) >= 1 / 255) & (np.abs(dx) <= e[0]) & (np.abs(dy) <= e[1])
@@ -125,6 +125,40 @@ def test_count_matches_brute_force(device, wdev, dtype):
             box += len(_box_tiles(m2n[pair], extn[pair])) if lo <= g < hi else 0
     assert counts.cpu().tolist() == expect and sum(expect) > 0
     assert sum(expect) < box, "the ellipse test should drop some of the boxes' tiles"
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_needles_at_every_angle_match_the_rectangle_minimum(device, wdev, dtype):
+    """Thin and long ellipses (up to 120:1 standard deviations, every angle) over a 13 x 8 tile image: the kernel's
+    row spans pick exactly the tiles whose pixel-centre rectangle the ellipse reaches (the numpy rectangle minimum
+    in float64), which hold every composited tile; most box tiles are dropped."""
+    w, h, n = 200, 120, 300
+    g = torch.Generator().manual_seed(5)
+    m2 = torch.rand(n, 2, generator=g, dtype=torch.float64) * torch.tensor([w + 40.0, h + 40.0]) - 20
+    angle = torch.rand(n, generator=g, dtype=torch.float64) * np.pi
+    angle[:8] = torch.arange(8, dtype=torch.float64) * np.pi / 4  # axis-aligned and diagonal needles too
+    sd = torch.rand(n, 2, generator=g, dtype=torch.float64) * torch.tensor([60.0, 0.5]) + torch.tensor([1.0, 0.2])
+    cos, sin = torch.cos(angle), torch.sin(angle)
+    rot = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
+    cov = rot @ torch.diag_embed(sd ** 2) @ rot.transpose(-1, -2) + 0.3 * torch.eye(2, dtype=torch.float64)
+    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
+    conics = torch.stack([cov[:, 1, 1] / det, -cov[:, 0, 1] / det, cov[:, 0, 0] / det], -1)
+    opac = torch.rand(n, generator=g, dtype=torch.float64) * 0.95 + 0.05
+    k = torch.sqrt(2 * torch.log(255 * opac))
+    ext = torch.stack([k * cov[:, 0, 0].sqrt(), k * cov[:, 1, 1].sqrt()], -1)
+    depth = torch.ones(n, dtype=torch.float64)
+    m2, conics, opac, ext, depth = [t.to(dtype=dtype, device=device) for t in (m2, conics, opac, ext, depth)]
+    grid = kb.raster_grid(n_images=1, n_gaussians=n, width=w, height=h)
+    image_view = torch.zeros(1, dtype=torch.int32, device=device)
+    image_range = torch.tensor([[0, n]], dtype=torch.int32, device=device)
+    _, _, counts = _count(grid, m2, conics, opac, ext, depth, image_view, image_range, device)
+    m2n, cn, on, extn = _numpy(m2, conics, opac, ext)
+    ref = [_ref_tiles(m2n[p], cn[p], on[p], extn[p], w, h) for p in range(n)]
+    drawn = [_composited_tiles(m2n[p], cn[p], on[p], extn[p], w, h) for p in range(n)]
+    box = [len(_box_tiles(m2n[p], extn[p], w, h)) for p in range(n)]
+    assert all(d <= r for d, r in zip(drawn, ref))
+    assert counts.cpu().tolist() == [len(r) for r in ref]
+    assert sum(len(r) for r in ref) < 0.6 * sum(box), "needles should drop most of their boxes' tiles"
 
 
 def test_ellipse_test_keeps_every_composited_tile(device, wdev):
