@@ -127,7 +127,13 @@ def _cpu_pool(workers: int) -> concurrent.futures.ThreadPoolExecutor:
 
 def cpu_launch_threads() -> int:
     """How many threads a CPU op splits one Warp launch over: torch's intra-op thread count
-    (``OMP_NUM_THREADS`` or ``torch.set_num_threads``), so one setting governs torch and Warp on the CPU."""
+    (``OMP_NUM_THREADS`` or ``torch.set_num_threads``), so one setting governs torch and Warp on the CPU.
+
+    One under ``FOCUSGS_WARP_DEBUG=1``: Warp's debug builds crashed (SIGSEGV inside raster_composite_fwd, at a
+    different render each run) when two threads launched them at once, and ran clean on one thread (2026-12-21,
+    an Omni-like checkpoint's evaluation on this CPU); the release builds pass the suite threaded."""
+    if debug_requested():
+        return 1
     return max(1, torch.get_num_threads())
 
 

@@ -92,3 +92,15 @@ def test_debug_env_rejects_other_values(monkeypatch):
         runtime.debug_requested()
     monkeypatch.setenv("FOCUSGS_WARP_DEBUG", "0")
     assert not runtime.debug_requested()
+
+
+def test_debug_env_launches_cpu_kernels_on_one_thread(monkeypatch):
+    """Warp's debug builds crashed when launched from two threads at once: under FOCUSGS_WARP_DEBUG=1 a CPU op
+    splits its launch over one thread whatever torch's thread count."""
+    from focusgs_warp import runtime
+
+    with runtime.torch_threads(2):
+        monkeypatch.setenv("FOCUSGS_WARP_DEBUG", "0")
+        assert runtime.cpu_launch_threads() == 2
+        monkeypatch.setenv("FOCUSGS_WARP_DEBUG", "1")
+        assert runtime.cpu_launch_threads() == 1
