@@ -94,7 +94,7 @@ show_png(OUT / "inputs.png", np.concatenate([np.concatenate([to_uint8(im) for im
 
 The model was rebuilt from the run config stored in the checkpoint and its weights loaded. It is the `gpu`
 scale: ResNet-18 + FPN 64, a (64, 128, 192) cross-view U-Net with pixelSplat's RGB skip conv, 15,000 completion
-queries in 4 blocks and a predicted sky, 19.3 M parameters. It was trained for 7 minutes on one H100 (732 steps)
+queries in 4 blocks and a predicted sky, 19.3 M parameters. It was trained for 7 minutes on one H200 (1,429 steps)
 on 32 other procedural streets (docs/demo_checkpoint.md).
 
 Expect recognisable novel views: facades with windows, lane lines, cars, trees, a blue sky. Edges are soft, and a
