@@ -17,6 +17,18 @@ from focusgs_warp.runtime import wp_float, wp_view
 W, H = 37, 20  # 3 x 2 tiles, the last column and row partial
 
 
+def _conics_and_extents(angle, sd, opac):
+    """Conics of 2D covariances with standard deviations ``sd`` [P, 2] turned by ``angle`` [P] (plus 0.3 px^2, as
+    the projection's eps2d), and their opacity-aware extents as the projection writes them (float64)."""
+    cos, sin = torch.cos(angle), torch.sin(angle)
+    rot = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
+    cov = rot @ torch.diag_embed(sd ** 2) @ rot.transpose(-1, -2) + 0.3 * torch.eye(2, dtype=torch.float64)
+    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
+    conics = torch.stack([cov[:, 1, 1] / det, -cov[:, 0, 1] / det, cov[:, 0, 0] / det], -1)
+    k = torch.sqrt(2 * torch.log(255 * opac))
+    return conics, torch.stack([k * cov[:, 0, 0].sqrt(), k * cov[:, 1, 1].sqrt()], -1)
+
+
 def _splats(n_views, n, device, dtype=torch.float32):
     """Random projected pairs: centres around the image, anisotropic 2D covariances (conics) with their
     opacity-aware extents as the projection writes them, every 5th pair culled (extent 0)."""
@@ -24,14 +36,8 @@ def _splats(n_views, n, device, dtype=torch.float32):
     m2 = (torch.rand(n_views * n, 2, generator=g, dtype=torch.float64) * torch.tensor([W + 10.0, H + 10.0]) - 5)
     angle = torch.rand(n_views * n, generator=g, dtype=torch.float64) * np.pi
     sd = torch.rand(n_views * n, 2, generator=g, dtype=torch.float64) * torch.tensor([5.0, 1.0]) + torch.tensor([0.5, 0.3])
-    cos, sin = torch.cos(angle), torch.sin(angle)
-    rot = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
-    cov = rot @ torch.diag_embed(sd ** 2) @ rot.transpose(-1, -2) + 0.3 * torch.eye(2, dtype=torch.float64)
-    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
-    conics = torch.stack([cov[:, 1, 1] / det, -cov[:, 0, 1] / det, cov[:, 0, 0] / det], -1)
     opac = torch.rand(n, generator=g, dtype=torch.float64) * 0.95 + 0.05
-    k = torch.sqrt(2 * torch.log(255 * opac)).repeat(n_views)
-    ext = torch.stack([k * cov[:, 0, 0].sqrt(), k * cov[:, 1, 1].sqrt()], -1)
+    conics, ext = _conics_and_extents(angle, sd, opac.repeat(n_views))
     ext[::5] = 0.0  # culled pairs
     depth = torch.rand(n_views * n, generator=g, dtype=torch.float64) + 0.5
     depth[3] = depth[4]  # a tie keeps pair order
@@ -138,14 +144,8 @@ def test_needles_at_every_angle_match_the_rectangle_minimum(device, wdev, dtype)
     angle = torch.rand(n, generator=g, dtype=torch.float64) * np.pi
     angle[:8] = torch.arange(8, dtype=torch.float64) * np.pi / 4  # axis-aligned and diagonal needles too
     sd = torch.rand(n, 2, generator=g, dtype=torch.float64) * torch.tensor([60.0, 0.5]) + torch.tensor([1.0, 0.2])
-    cos, sin = torch.cos(angle), torch.sin(angle)
-    rot = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
-    cov = rot @ torch.diag_embed(sd ** 2) @ rot.transpose(-1, -2) + 0.3 * torch.eye(2, dtype=torch.float64)
-    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
-    conics = torch.stack([cov[:, 1, 1] / det, -cov[:, 0, 1] / det, cov[:, 0, 0] / det], -1)
     opac = torch.rand(n, generator=g, dtype=torch.float64) * 0.95 + 0.05
-    k = torch.sqrt(2 * torch.log(255 * opac))
-    ext = torch.stack([k * cov[:, 0, 0].sqrt(), k * cov[:, 1, 1].sqrt()], -1)
+    conics, ext = _conics_and_extents(angle, sd, opac)
     depth = torch.ones(n, dtype=torch.float64)
     m2, conics, opac, ext, depth = [t.to(dtype=dtype, device=device) for t in (m2, conics, opac, ext, depth)]
     grid = kb.raster_grid(n_images=1, n_gaussians=n, width=w, height=h)
@@ -230,15 +230,21 @@ def test_emit_sort_ranges_list_each_tile_by_depth(device, wdev, ellipse_test):
             assert ids[start[slot]:end[slot]] == expect
 
 
-def test_emit_writes_no_more_than_its_counts(device, wdev):
-    """Counts short of the true tile count (a count/emit disagreement): each pair writes only its own slots, and the
-    first ``count`` of them are its first tiles in emit order; nothing lands past the array's used part."""
-    n = 12
+def _one_image_box_counts(n, device):
+    """``n`` random pairs in one image with the box test: the splats, the grid, the Warp views and the counts."""
     m2, conics, opac, ext, depth = _splats(1, n, device)
     image_view = torch.zeros(1, dtype=torch.int32, device=device)
     image_range = torch.tensor([[0, n]], dtype=torch.int32, device=device)
     grid = kb.raster_grid(n_images=1, n_gaussians=n, width=W, height=H, ellipse_test=False)
     splats, ext_wp, counts = _count(grid, m2, conics, opac, ext, depth, image_view, image_range, device)
+    return m2, conics, opac, ext, depth, image_view, grid, splats, ext_wp, counts
+
+
+def test_emit_writes_no_more_than_its_counts(device, wdev):
+    """Counts short of the true tile count (a count/emit disagreement): each pair writes only its own slots, and the
+    first ``count`` of them are its first tiles in emit order; nothing lands past the array's used part."""
+    n = 12
+    m2, conics, opac, ext, depth, image_view, grid, splats, ext_wp, counts = _one_image_box_counts(n, device)
     assert int(counts.max()) > 1, "the scene must have splats over several tiles"
     short = counts.clamp(max=1)
     offsets = torch.cumsum(short, 0, dtype=torch.int32) - short
@@ -262,11 +268,7 @@ def test_emit_fills_slots_its_tiles_leave_short_with_a_key_past_every_tile(devic
     get no run, and the ranges write nothing outside the slot arrays (2026-12-21: on an H200 the Omni-like row died
     of an illegal memory access; uninitialised keys here would index the slot arrays at random)."""
     n = 12
-    m2, conics, opac, ext, depth = _splats(1, n, device)
-    image_view = torch.zeros(1, dtype=torch.int32, device=device)
-    image_range = torch.tensor([[0, n]], dtype=torch.int32, device=device)
-    grid = kb.raster_grid(n_images=1, n_gaussians=n, width=W, height=H, ellipse_test=False)
-    splats, ext_wp, counts = _count(grid, m2, conics, opac, ext, depth, image_view, image_range, device)
+    m2, conics, opac, ext, depth, image_view, grid, splats, ext_wp, counts = _one_image_box_counts(n, device)
     extra = torch.arange(n, device=device, dtype=torch.int32) % 3  # 0, 1 or 2 slots too many per pair
     long = counts + extra
     offsets = torch.cumsum(long, 0, dtype=torch.int32) - long
