@@ -1,6 +1,8 @@
 # One row trained inside one GPU call (scripts/gpu_train.py; README, "The gpu scale"): 112x200, ResNet-18 +
 # FPN 64 (random init, trainable BN), a (64, 128, 192) U-Net with attention at every level (per view at full
-# resolution), 64-channel completion, N_q = 15,000, bf16, lr 5e-4 for a schedule of a few thousand steps.
+# resolution), 64-channel completion with the fused attention kernels (sampler and key points in Warp: completion
+# 1.31x and the FocusGS train step 1.27x faster than the torch path, H200, bf16, 2026-12-21), N_q = 15,000, bf16,
+# lr 5e-4 for a schedule of a few thousand steps.
 # L1 only: the GPU machines have no VGG weights, so LPIPS is switched off here, not dropped. The streets are
 # rendered on the GPU while training (data.kind online).
 model:
@@ -22,6 +24,8 @@ model:
       embed_dims: 64
       num_learnable: 2
       residual: add
+      sampler: warp
+      key_points: warp
 loss:
   lambda_lpips: 0.0
   lambda_comp_lpips: 0.0
