@@ -15,7 +15,8 @@ Activations: opacity sigmoid; scale ``exp(x) * scale_base`` (scale_base 0.01 m, 
 pre-exp value); quaternion (w, x, y, z) L2-normalised; rgb sigmoid; offset raw, in metres.
 
 Depth d (the per-pixel depth handed to ambiguity localization):
-- ``use_depth_init`` (paper row (b), Omni-Scene): d = pseudo-depth (holes filled, ``fill_depth_holes``); with
+- ``use_depth_init`` (paper row (b), Omni-Scene): d = pseudo-depth (holes filled, ``fill_depth_holes``; with
+  ``depth_align`` each view's scale first corrected to agree with its overlapping neighbours); with
   ``depth_residual`` the head adds a bounded multiplicative correction
   ``d = pseudo * exp(depth_residual_max * tanh(x))`` (positive, within +-22 % for the default 0.2).
 - without it (row (a)): ``d = depth_near + depth_scale * softplus(x)``: positive, beyond ``depth_near``,
@@ -36,6 +37,7 @@ from focusgs_warp import paper
 from focusgs_warp.checks import check_finite_float, check_positive_int, check_tensor
 from focusgs_warp.config import check_fields
 from focusgs_warp.geometry import pixel_rays, plucker_rays
+from focusgs_warp.model.depth_align import align_depth_scales
 from focusgs_warp.model.depth_fill import fill_depth_holes
 from focusgs_warp.model.gaussians import Gaussians
 
@@ -79,6 +81,9 @@ class PixelBranchConfig:
     """With depth init, fill pseudo-depth holes (value 0, no measurement) from their neighbourhood before the
     depth places Gaussians and feeds the ambiguity mask (focusgs_warp.model.depth_fill); the confidence
     channel stays 0 there. False uses the holes as they are (their Gaussians sit on the camera centre)."""
+    depth_align: bool = False
+    """With depth init, correct each view's pseudo-depth scale so the views agree where they overlap, before
+    anything reads it (:func:`focusgs_warp.model.depth_align.align_depth_scales`; not in the paper's protocol)."""
     depth_input_scale: float = 20.0
     """Pseudo-depth is divided by this before concatenation (Omni-Scene: 20 m)."""
     depth_near: float = 0.5
@@ -137,6 +142,8 @@ class PixelBranchConfig:
                 raise ValueError(f"attn_sr_ratios: expected ints >= 0, got {sr!r}")
             if sr and w % self.num_heads:
                 raise ValueError(f"num_heads: {self.num_heads} does not divide attended width {w}")
+        if self.depth_align and not self.use_depth_init:
+            raise ValueError("depth_align: needs use_depth_init=True (it aligns the pseudo-depth)")
         if self.depth_residual and not self.use_depth_init:
             raise ValueError("depth_residual: needs use_depth_init=True (the residual corrects the pseudo-depth)")
         if self.compile:
@@ -394,6 +401,8 @@ class PixelBranch(nn.Module):
             images: the input RGB in [0, 1], [V, H, W, 3]; required with ``rgb_skip``.
         """
         self._check_inputs(features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids, images)
+        if self.config.use_depth_init and self.config.depth_align:
+            pseudo_depth = align_depth_scales(pseudo_depth, Ks, viewmats)[0]
         if self.config.use_depth_init and self.config.fill_depth_holes:
             pseudo_depth = fill_depth_holes(pseudo_depth)
         x, origins, dirs = self._embed(features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids,
