@@ -42,13 +42,19 @@ def main(argv: list[str] | None = None) -> int:
     for align in (False, True):
         model.pixel.config = dataclasses.replace(cfg.model.pixel, depth_align=align)
         result = evaluate(model, samples, device=a.device, warmup=0).to_dict()
-        result.pop("per_sample")
+        per_sample = result.pop("per_sample")
+        result["novel_psnr_per_sample"] = [row["novel"]["psnr"] for row in per_sample]
         report["aligned" if align else "as_given"] = result
         r = result["regions"] or {}
         print(f"depth_align={align!s:5s} PSNR all/novel/input {result['all']['psnr']:.2f} / "
               f"{result['novel']['psnr']:.2f} / {result['input']['psnr']:.2f}  SSIM novel "
               f"{result['novel']['ssim']:.3f}  inside/outside {r.get('psnr_in', float('nan')):.2f} / "
               f"{r.get('psnr_out', float('nan')):.2f}")
+    gain = [y - x for x, y in zip(report["as_given"]["novel_psnr_per_sample"],
+                                  report["aligned"]["novel_psnr_per_sample"])]
+    report["novel_psnr_gain_per_sample"] = gain
+    print(f"novel-view PSNR gain per sample: min {min(gain):+.2f}, max {max(gain):+.2f}, "
+          f"{sum(g > 0 for g in gain)} of {len(gain)} samples up")
     if a.out:
         write_json(a.out, report)
     return 0

@@ -1,6 +1,6 @@
 """Does a depth-init model undo the pseudo depth's per-view scale error? Per-view depth scales against the truth.
 
-    python scripts/depth_scale.py --checkpoint focusgs_warp/assets/demo.pt [--samples 8] [--out JSON]
+    python scripts/depth_scale.py --checkpoint focusgs_warp/assets/demo.pt [--samples 8] [--align] [--out JSON]
 
 The pseudo depth (``data/pseudo_depth.py``, Metric3D's stand-in) is the truth times a per-image scale
 ``exp(N(0, 0.08))``, a smooth field and per-pixel noise, blurred at edges. Each input view therefore gets its
@@ -22,11 +22,14 @@ Per view these are log scale errors. Reported: their spread over views (std), th
 about its sample's mean (the part that makes views disagree: a common scale of all six views is harmless for
 novel views of the same rig, as every view moves together), and the least-squares slope of the model's
 per-view error on the pseudo depth's (1: the residual passes the scale error through; 0: it removes it).
+``--align`` runs the model with ``model.pixel.depth_align`` on (``focusgs_warp/model/depth_align.py``): ``pseudo``
+is then still the depth as given, and the model's rows show what the alignment left.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 
@@ -71,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--samples", type=int, default=8)
     p.add_argument("--edge-ratio", type=float, default=1.05,
                    help="a pixel counts when its 3x3 neighbours' true depths are within this factor of its own")
+    p.add_argument("--align", action="store_true", help="run the model with model.pixel.depth_align on")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
@@ -82,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     if not cfg.model.pixel.use_depth_init:
         raise ValueError(f"--checkpoint: expected a depth-init row (model.pixel.use_depth_init), got row "
                          f"{cfg.row!r}")
+    if a.align:
+        model.pixel.config = dataclasses.replace(cfg.model.pixel, depth_align=True)
     near, far = cfg.model.ambiguity.depth_range
     test = open_dataset(cfg.data, "test")
     n = min(a.samples, len(test))
@@ -111,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
             mean = sum(e) / len(e)
             centred[k] += [x - mean for x in e]
     report = {
-        "checkpoint": a.checkpoint, "row": cfg.row, "samples": n, "views": len(pixels),
+        "checkpoint": a.checkpoint, "row": cfg.row, "depth_align": a.align, "samples": n, "views": len(pixels),
         "edge_ratio": a.edge_ratio, "pixels_per_view_median": sorted(pixels)[len(pixels) // 2],
         "log_scale_std": {k: std(e) for k, e in per_view.items()},
         "log_scale_std_within_sample": {k: std(e) for k, e in centred.items()},

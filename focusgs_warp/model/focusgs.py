@@ -95,6 +95,9 @@ class Reconstruction:
         anchors: the sampled query anchors [Q, 3] before refinement, or None.
         mask_logits: the learned mask head's logits [V, H, W] (``learned`` source only), or None.
         sky: the predicted sky (``model.sky``), or None (black).
+        pseudo_depth: the input views' pseudo depth as the pixel branch read it ([V, H, W], m, holes 0;
+            scale-corrected with ``model.pixel.depth_align``), or None without depth init: the masked depth
+            term's target.
     """
 
     base: Gaussians
@@ -107,6 +110,7 @@ class Reconstruction:
     anchors: torch.Tensor | None = None
     mask_logits: torch.Tensor | None = None
     sky: Sky | None = None
+    pseudo_depth: torch.Tensor | None = None
 
     def render(self, views) -> Render:
         """G_final rendered at ``views`` over the sky (black without one): what every score and image uses."""
@@ -189,7 +193,7 @@ class FocusGS(nn.Module):
         with stage("pixel"):
             pix = self.pixel(levels[0], Ks=views.Ks, viewmats=views.viewmats, height=H, width=W,
                              pseudo_depth=sample.pseudo_depth, pseudo_conf=sample.pseudo_conf, images=views.images)
-            recon = Reconstruction(base=pix.gaussians, depth=pix.depth, sky=sky)
+            recon = Reconstruction(base=pix.gaussians, depth=pix.depth, sky=sky, pseudo_depth=pix.pseudo_depth)
             if self.mask_head is not None:
                 recon.mask_logits = self.mask_head(pix.features)[:, 0]
         if self.completion is not None:

@@ -25,7 +25,7 @@ Depth d (the per-pixel depth handed to ambiguity localization):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 
 import torch
@@ -288,12 +288,15 @@ class PixelBranchOutput:
         depth: per-pixel camera-z depth d [m] used for the centres, [V, H, W] (ambiguity localization input).
         features: U-Net output per pixel, [V, unet_channels[0], H, W] (for the completion module).
         offsets: centre offsets delta [m], world frame, [V, H, W, 3].
+        pseudo_depth: the pseudo depth as the branch read it, [V, H, W] (m, holes 0: before hole filling;
+            scale-corrected with ``depth_align``), or None without depth init.
     """
 
     gaussians: Gaussians
     depth: torch.Tensor
     features: torch.Tensor
     offsets: torch.Tensor
+    pseudo_depth: torch.Tensor | None = None
 
 
 class PixelBranch(nn.Module):
@@ -403,6 +406,7 @@ class PixelBranch(nn.Module):
         self._check_inputs(features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids, images)
         if self.config.use_depth_init and self.config.depth_align:
             pseudo_depth = align_depth_scales(pseudo_depth, Ks, viewmats)[0]
+        read = pseudo_depth if self.config.use_depth_init else None
         if self.config.use_depth_init and self.config.fill_depth_holes:
             pseudo_depth = fill_depth_holes(pseudo_depth)
         x, origins, dirs = self._embed(features, Ks, viewmats, height, width, pseudo_depth, pseudo_conf, camera_ids,
@@ -410,7 +414,8 @@ class PixelBranch(nn.Module):
         feats = self.unet(x)
         raw = self.head(feats).permute(0, 2, 3, 1)  # [V, H, W, 14 (+1)]
         with torch.autocast(device_type=raw.device.type, enabled=False):  # Gaussians in full precision
-            return self._decode(raw.to(origins.dtype), origins, dirs, pseudo_depth, feats)
+            out = self._decode(raw.to(origins.dtype), origins, dirs, pseudo_depth, feats)
+        return replace(out, pseudo_depth=read)
 
     def _decode(self, raw, origins, dirs, pseudo_depth, feats) -> PixelBranchOutput:
         parts = torch.split(raw, list(HEAD_CHANNELS.values()) + [raw.shape[-1] - 14], dim=-1)

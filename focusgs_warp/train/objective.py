@@ -183,7 +183,9 @@ class Objective:
         if mask is None:
             mask = volume_range_mask(sample, (cfg.volume.pc_range if recon.volume is not None
                                               else cfg.ambiguity.volume_range))
-        depth_in = dict(comp_target_depth=sample.pseudo_depth, depth_weights=sample.pseudo_conf)
+        # the depth G_base was placed at (model.pixel.depth_align corrects the views' scales) where the model read one
+        target_depth = sample.pseudo_depth if recon.pseudo_depth is None else recon.pseudo_depth.detach()
+        depth_in = dict(comp_target_depth=target_depth, depth_weights=sample.pseudo_conf)
         if self.loss.config.comp_views is CompViews.INPUTS:
             union = self.loss.config.comp_render is CompRender.UNION
             extra = recon.render(sample.inputs) if union else render(recon.extra, sample.inputs)

@@ -126,15 +126,16 @@ def test_the_pixel_branch_places_gaussians_at_the_aligned_depth():
     Ks, viewmats = Ks.float(), viewmats.float()
     cfg = dict(in_channels=8, channels=8, unet_channels=(16, 16), attn_sr_ratios=(0, 0), num_heads=2, norm_groups=4)
     features = torch.randn(6, 8, h // 4, w // 4)
-    out = {}
+    out, read = {}, {}
     for align in (False, True):
         branch = PixelBranch(PixelBranchConfig(**cfg, depth_align=align)).eval()
         torch.manual_seed(1)
         branch.load_state_dict(PixelBranch(PixelBranchConfig(**cfg)).state_dict())
         with torch.no_grad():
-            out[align] = branch(features, Ks=Ks, viewmats=viewmats, height=h, width=w, pseudo_depth=pseudo).depth
-    assert torch.equal(out[False], pseudo)
+            res = branch(features, Ks=Ks, viewmats=viewmats, height=h, width=w, pseudo_depth=pseudo)
+        out[align], read[align] = res.depth, res.pseudo_depth
+    assert torch.equal(out[False], pseudo) and torch.equal(read[False], pseudo)
     expected = align_depth_scales(pseudo, Ks, viewmats)[0]
-    assert torch.allclose(out[True], expected)
+    assert torch.allclose(out[True], expected) and torch.allclose(read[True], expected)
     log_err = torch.log(out[True].double() / depth).median(-1).values.median(-1).values
     assert (log_err - log_err.mean()).abs().max() < 1e-2  # from 0.12 (coarser pixels than above)

@@ -335,3 +335,26 @@ def test_sky_rgb_term_is_the_l1_of_the_sky_alone_on_far_pseudo_depth_and_trains_
     terms["sky_rgb"].backward()
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.pixel.head.parameters())
     assert model.sky.mlp[-1].weight.grad.abs().sum() > 0
+
+
+def test_comp_depth_target_is_the_pseudo_depth_the_base_was_placed_at(monkeypatch):
+    """With model.pixel.depth_align the masked depth term's target is the scale-corrected pseudo depth the pixel
+    branch read, not the sample's (the correction itself is tests/model/test_depth_align.py's; here it is a
+    stand-in that scales each view by a known factor)."""
+    import focusgs_warp.model.pixel_branch as pixel_branch
+
+    factors = torch.tensor([1.1, 0.9, 1.0, 1.05, 0.95, 1.2])
+    monkeypatch.setattr(pixel_branch, "align_depth_scales",
+                        lambda depth, Ks, viewmats: (depth * factors[:, None, None], torch.log(factors)))
+    torch.manual_seed(0)
+    sample = tiny_sample()
+    obj = Objective(FocusGSLoss(NO_LPIPS))
+    seen = {}
+    forward = obj.loss.forward
+    monkeypatch.setattr(obj.loss, "forward", lambda *a, **k: seen.update(k) or forward(*a, **k))
+    for align in (False, True):
+        cfg = tiny_config("focusgs")
+        cfg = dataclasses.replace(cfg, pixel=dataclasses.replace(cfg.pixel, depth_align=align))
+        obj(FocusGS(cfg).train(), sample)
+        expected = sample.pseudo_depth * (factors[:, None, None] if align else 1.0)
+        torch.testing.assert_close(seen["comp_target_depth"], expected)
