@@ -102,11 +102,12 @@ def align_depth_scales(depth: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Te
             raise ValueError(f"{name}: expected a positive int, got {value!r}")
     if not max_log_error > 0:
         raise ValueError(f"max_log_error: expected > 0, got {max_log_error}")
-    geometry = {"Ks": Ks.double(), "viewmats": viewmats.double()}
+    Ks64, viewmats64 = Ks.double(), viewmats.double()
     t = torch.zeros(v, dtype=torch.float64, device=depth.device)
-    for _ in range(iterations):
-        current = depth.double() * torch.exp(t)[:, None, None]
-        median, count = pair_log_offsets(current, geometry["Ks"], geometry["viewmats"], depth_range=depth_range,
-                                         stride=stride, max_log_error=max_log_error)
-        t = t + solve_log_scales(median, count, min_pixels=min_pixels)
+    with torch.autocast(device_type=depth.device.type, enabled=False):  # float64 geometry under bf16 autocast too
+        for _ in range(iterations):
+            current = depth.double() * torch.exp(t)[:, None, None]
+            median, count = pair_log_offsets(current, Ks64, viewmats64, depth_range=depth_range, stride=stride,
+                                             max_log_error=max_log_error)
+            t = t + solve_log_scales(median, count, min_pixels=min_pixels)
     return (depth * torch.exp(t).to(depth.dtype)[:, None, None]), t

@@ -58,6 +58,16 @@ def test_known_per_view_scales_are_undone_up_to_a_common_scale():
     assert (s - s.mean()).abs().max() > 0.1
 
 
+def test_bf16_autocast_changes_nothing():
+    depth, Ks, viewmats = box_scene()
+    scaled = (depth * torch.exp(torch.linspace(-0.1, 0.1, 6, dtype=torch.float64))[:, None, None]).float()
+    Ks, viewmats = Ks.float(), viewmats.float()
+    plain = align_depth_scales(scaled, Ks, viewmats)
+    with torch.autocast(device_type="cpu", dtype=torch.bfloat16):
+        mixed = align_depth_scales(scaled, Ks, viewmats)
+    assert torch.equal(plain[1], mixed[1]) and torch.equal(plain[0], mixed[0])
+
+
 def test_one_iteration_leaves_more_error_than_three():
     depth, Ks, viewmats = box_scene()
     s = torch.tensor([0.15, -0.15, 0.15, -0.15, 0.15, -0.15], dtype=torch.float64)
