@@ -38,6 +38,7 @@ import torch
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..")))
 
 from focusgs_warp.data.registry import open_dataset  # noqa: E402
+from focusgs_warp.model.depth_fill import window_range  # noqa: E402
 from focusgs_warp.report import write_json  # noqa: E402
 from focusgs_warp.restore import model_from_checkpoint  # noqa: E402
 
@@ -49,12 +50,11 @@ def camera_z(means: torch.Tensor, viewmats: torch.Tensor) -> torch.Tensor:
 
 
 def smooth_pixels(depth: torch.Tensor, ratio: float) -> torch.Tensor:
-    """bool [V, H, W]: pixels whose 3x3 neighbours' depths lie within a factor ``ratio`` of their own."""
-    pool = torch.nn.functional.max_pool2d
-    d = depth[:, None]
-    hi = pool(d, 3, stride=1, padding=1)[:, 0]
-    lo = -pool(torch.where(d > 0, -d, torch.full_like(d, -float("inf"))), 3, stride=1, padding=1)[:, 0]
-    return (depth > 0) & (hi <= ratio * depth) & (lo >= depth / ratio)
+    """bool [V, H, W]: surface pixels whose 3x3 surface neighbours' depths lie within a factor ``ratio`` of their
+    own (0 = sky, never a neighbour)."""
+    surface = depth > 0
+    lo, hi = window_range(depth, surface, 3)
+    return surface & (hi <= ratio * depth) & (lo >= depth / ratio)
 
 
 def slope(x: list[float], y: list[float]) -> float:

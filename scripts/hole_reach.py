@@ -40,25 +40,13 @@ from focusgs_warp.data.registry import open_dataset  # noqa: E402
 from focusgs_warp.eval import metrics  # noqa: E402
 from focusgs_warp.eval.evaluate import HOLE_ALPHA  # noqa: E402
 from focusgs_warp.geometry import pixel_rays, project_points  # noqa: E402
+from focusgs_warp.model.depth_fill import window_range  # noqa: E402
 from focusgs_warp.model.query_sources import liftable, manifold_mask  # noqa: E402
 from focusgs_warp.ops.lifting import lift_segments  # noqa: E402
 from focusgs_warp.report import write_json  # noqa: E402
 from focusgs_warp.restore import model_from_checkpoint  # noqa: E402
 
 CHUNK = 512
-
-
-def window_range(depth: torch.Tensor, valid: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Min and max of ``depth`` [V, H, W] over each pixel's k x k window, over ``valid`` pixels only (a pixel
-    whose window holds no valid pixel keeps its own depth)."""
-    if k % 2 != 1 or k < 1:
-        raise ValueError(f"k: expected an odd window side >= 1, got {k}")
-    inf = torch.tensor(float("inf"), dtype=depth.dtype)
-    pool = torch.nn.functional.max_pool2d
-    hi = pool(torch.where(valid, depth, -inf)[:, None], k, stride=1, padding=k // 2)[:, 0]
-    lo = -pool(torch.where(valid, -depth, -inf)[:, None], k, stride=1, padding=k // 2)[:, 0]
-    keep = torch.isfinite(hi) & torch.isfinite(lo)
-    return torch.where(keep, lo, depth), torch.where(keep, hi, depth)
 
 
 def point_segment_distance(x: torch.Tensor, p0: torch.Tensor, p1: torch.Tensor) -> torch.Tensor:

@@ -5,6 +5,8 @@ pixel-aligned Gaussians on the camera centre and makes a fake depth edge around 
 mask. :func:`fill_depth_holes` replaces each hole by the mean of the valid depths around it at the
 finest scale where there are any (push-pull: weighted 2x2 sum pyramid down, nearest upsampling back),
 so valid pixels keep their value exactly and a hole takes the depth of its surroundings.
+:func:`window_range` gives the min and max of the valid depths in each pixel's k x k window (the depth span a
+dilated mask pixel can reach; a depth-edge test).
 """
 
 from __future__ import annotations
@@ -46,4 +48,17 @@ def fill_depth_holes(depth: torch.Tensor, valid: torch.Tensor | None = None) -> 
     return torch.where(valid | ~has_any, depth, out)
 
 
-__all__ = ["fill_depth_holes"]
+
+def window_range(depth: torch.Tensor, valid: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Min and max of ``depth`` [V, H, W] over each pixel's k x k window, over ``valid`` pixels only (a pixel
+    whose window holds no valid pixel keeps its own depth)."""
+    if k % 2 != 1 or k < 1:
+        raise ValueError(f"k: expected an odd window side >= 1, got {k}")
+    inf = torch.tensor(float("inf"), dtype=depth.dtype)
+    hi = F.max_pool2d(torch.where(valid, depth, -inf)[:, None], k, stride=1, padding=k // 2)[:, 0]
+    lo = -F.max_pool2d(torch.where(valid, -depth, -inf)[:, None], k, stride=1, padding=k // 2)[:, 0]
+    keep = torch.isfinite(hi) & torch.isfinite(lo)
+    return torch.where(keep, lo, depth), torch.where(keep, hi, depth)
+
+
+__all__ = ["fill_depth_holes", "window_range"]

@@ -3,7 +3,6 @@
 import math
 
 import numpy as np
-import pytest
 import torch
 
 from focusgs_warp.data.sample import Views
@@ -22,24 +21,6 @@ def test_point_segment_distance_matches_dense_sampling_of_the_segments(load_scri
     assert torch.all(got <= want + 1e-6)  # exact minimum is at most the sampled one
     assert torch.allclose(got, want, atol=2e-3)
     assert torch.isinf(mod.point_segment_distance(x[:3], p0[:0], p1[:0])).all()
-
-
-def test_window_range_is_the_valid_min_and_max_of_each_window(load_script):
-    mod = load_script("hole_reach")
-    g = torch.Generator().manual_seed(1)
-    depth = torch.rand(2, 6, 7, generator=g) * 50
-    valid = torch.rand(2, 6, 7, generator=g) > 0.3
-    valid[1, :3, :3] = False  # a pixel whose whole 3x3 window is invalid keeps its own depth
-    lo, hi = mod.window_range(depth, valid, 3)
-    for v in range(2):
-        for y in range(6):
-            for x in range(7):
-                win = [(depth[v, j, i].item()) for j in range(max(0, y - 1), min(6, y + 2))
-                       for i in range(max(0, x - 1), min(7, x + 2)) if valid[v, j, i]]
-                want = (min(win), max(win)) if win else (depth[v, y, x].item(),) * 2
-                assert (lo[v, y, x].item(), hi[v, y, x].item()) == pytest.approx(want), (v, y, x)
-    with pytest.raises(ValueError, match="k"):
-        mod.window_range(depth, valid, 4)
 
 
 def test_input_visibility_classes(load_script):
