@@ -1,6 +1,6 @@
 """One row, start to finish, inside one GPU call: streets -> train -> evaluate -> results and weights.
 
-    python scripts/gpu_train.py --row focusgs --out $OUT [--minutes 7] [--work /tmp/run] [key.path=value ...]
+    python scripts/gpu_train.py --row focusgs --out $OUT [--minutes 7] [--work /tmp/run] [--name NAME] [key=value ...]
 
 1. the row at the ``gpu`` scale (``focusgs_warp/configs``; + overrides) with ``data.kind=online``: the train and test streets are generated
    in parallel on the machine's cores (``data.root``), bins are ray-cast on the GPU at every step.
@@ -88,6 +88,8 @@ def log_tail(path: str, lines: int = 30) -> list[str]:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--row", required=True)
+    p.add_argument("--name", help="the run's folder and file names under --work (default: the row); two runs of "
+                   "one row side by side, e.g. with and without an option, need two names")
     p.add_argument("--out", required=True)
     p.add_argument("--work", default="/tmp/focusgs_run")
     p.add_argument("--minutes", type=float, default=7.0)
@@ -100,8 +102,11 @@ def main() -> int:
     a = p.parse_args()
     os.makedirs(a.out, exist_ok=True)
     os.makedirs(a.work, exist_ok=True)
-    log = os.path.join(a.work, f"{a.row}.log")
-    run_dir = os.path.join(a.work, a.row)
+    name = a.name or a.row
+    if not name or os.sep in name or name in (".", ".."):
+        p.error(f"--name: expected a folder name without {os.sep!r}, got {name!r}")
+    log = os.path.join(a.work, f"{name}.log")
+    run_dir = os.path.join(a.work, name)
     refused = earlier_checkpoint(run_dir, a.resume)
     if refused:
         p.error(refused)
@@ -122,10 +127,10 @@ def main() -> int:
         return 1
     # fp32, as the GPU rows so far were scored (eval's own default is bf16 on CUDA)
     run(py + ["eval", "--checkpoint", ckpt, "--device", a.device, "--precision", "fp32",
-              "--out", os.path.join(a.work, f"{a.row}_eval.json")], log)
+              "--out", os.path.join(a.work, f"{name}_eval.json")], log)
 
-    summary = {"row": a.row, "train_exit": rc, "train_seconds": train_s, "checkpoint": os.path.basename(ckpt),
-               "overrides": a.overrides, "train_log_tail": train_tail}
+    summary = {"row": a.row, "name": name, "train_exit": rc, "train_seconds": train_s,
+               "checkpoint": os.path.basename(ckpt), "overrides": a.overrides, "train_log_tail": train_tail}
     import torch
 
     from focusgs_warp.eval.compare import save_compare
@@ -142,7 +147,7 @@ def main() -> int:
         summary["bf16"] = bf16_agreement_bins(model, test, a.device, 4)
     if not a.no_weights:
         summary["weights"] = [os.path.basename(x) for x in export_parts(ckpt, a.out)]
-    with open(os.path.join(a.work, f"{a.row}_eval.json")) as f:
+    with open(os.path.join(a.work, f"{name}_eval.json")) as f:
         summary["eval"] = json.load(f)
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         logged = [json.loads(line) for line in f if line.strip()]

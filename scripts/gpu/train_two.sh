@@ -8,12 +8,16 @@
 # EXTRA="key=value ..." to both rows (e.g. model.pixel.rgb_skip=true).
 # Each call trains in a fresh work folder (streets generated again): a second call on a warm machine must not find
 # the first call's checkpoints (scripts/gpu_train.py refuses them; on 2026-12-21 it did not, and reported them).
-steps=${1:-2000}; minutes=${2:-7}; a=${3:-focusgs}; b=${4:-pixel_baseline}
+# A row may be given as ROW:NAME (e.g. `focusgs:align focusgs` with EXTRA_A="model.pixel.depth_align=true"): NAME
+# names its folders here and under $OUT, so one row can run beside itself with and without an option.
+steps=${1:-2000}; minutes=${2:-7}; ra=${3:-focusgs}; rb=${4:-pixel_baseline}
+a=${ra#*:}; ra=${ra%%:*}; b=${rb#*:}; rb=${rb%%:*}
+if [ "$a" = "$b" ]; then echo "train_two: the two runs need distinct names (ROW:NAME), got $a twice"; exit 2; fi
 work=$(mktemp -d /tmp/focusgs_run.XXXX); echo "train_two: work folder $work"
 keep="trainer.checkpoint_every=100 trainer.keep_checkpoints=null"  # every 100 steps, for the equal-step eval
-python3 scripts/gpu_train.py --row $a --work $work --out $OUT/$a --minutes $minutes --bf16-check \
+python3 scripts/gpu_train.py --row $ra --name $a --work $work --out $OUT/$a --minutes $minutes --bf16-check \
   trainer.max_steps=$steps $keep ${EXTRA:-} ${EXTRA_A:-} > $work/$a.out 2>&1 &
-python3 scripts/gpu_train.py --row $b --work $work --out $OUT/$b --minutes $minutes --no-weights \
+python3 scripts/gpu_train.py --row $rb --name $b --work $work --out $OUT/$b --minutes $minutes --no-weights \
   trainer.max_steps=$steps $keep ${EXTRA:-} > $work/$b.out 2>&1 &
 wait
 tail -n 5 $work/$a.out $work/$b.out; tail -n 3 $work/*.log

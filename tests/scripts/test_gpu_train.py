@@ -39,3 +39,28 @@ def test_log_tail_drops_warnings_and_keeps_the_end(load_script, tmp_path):
     log.write_text("".join(f"line {i}\n" for i in range(50)) + "UserWarning: noise\nTraceback: the cause\n")
     tail = load_script("gpu_train").log_tail(str(log), lines=3)
     assert tail == ["line 48", "line 49", "Traceback: the cause"]
+
+
+def test_a_named_run_is_refused_under_its_own_name(tmp_path):
+    """--name puts the run in WORK/NAME: an earlier run of the row under another name does not block it, and an
+    earlier run under this name does (one row beside itself with and without an option, scripts/gpu/train_two.sh)."""
+    _earlier_run(tmp_path, row="align")
+    cmd = [sys.executable, "scripts/gpu_train.py", "--row", "focusgs", "--work", str(tmp_path),
+           "--out", str(tmp_path / "out"), "--device", "cpu"]
+    out = subprocess.run(cmd + ["--name", "align"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "already holds checkpoints" in out.stderr, out.stderr[-2000:]
+    assert not os.path.exists(tmp_path / "align.log")
+
+
+def test_a_name_must_be_a_folder_name(tmp_path):
+    out = subprocess.run([sys.executable, "scripts/gpu_train.py", "--row", "focusgs", "--work", str(tmp_path),
+                          "--out", str(tmp_path / "out"), "--device", "cpu", "--name", "a/b"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "--name: expected a folder name" in out.stderr, out.stderr[-2000:]
+
+
+def test_train_two_refuses_two_runs_of_one_name(tmp_path):
+    out = subprocess.run(["bash", "scripts/gpu/train_two.sh", "10", "1", "focusgs:x", "pixel_baseline:x"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60, env={**os.environ, "OUT": str(tmp_path)})
+    assert out.returncode == 2 and "distinct names" in out.stdout, out.stdout + out.stderr
+    assert list(tmp_path.iterdir()) == []  # nothing was started
