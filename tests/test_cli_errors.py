@@ -73,6 +73,8 @@ def test_train_into_a_run_with_checkpoints_without_resume(tiny_dataset, capsys, 
 @pytest.mark.parametrize("argv, needle", [
     (["render", "--checkpoint", "x.pt", "--out", "o", "--index", "-1"], "--index: expected an int >= 0"),
     (["bench", "model", "--resolution", "0x0"], "--resolution: expected H, W >= 16"),
+    (["train", "--row", "focusgs", "--resume", "data.kind=online"],
+     "--resume: expected a checkpoint file, got 'data.kind=online', which looks like a config override"),
     (["bench", "model", "--rows", "xyz"], "--rows: unknown row(s) ['xyz']"),
     (["bench", "raster", "--cases", "xyz"], "--cases: expected letters out of 'abc'"),
     (["bench", "raster", "--tile-test", "ellipse,disc"], "--tile-test: unknown tile test(s) ['disc']"),

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import signal
 import sys
 
@@ -38,9 +39,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run config YAML: a whole config, or with --row/--scale the changes to that row")
     parser.add_argument("--print-config", action="store_true", help="print the config as YAML and exit")
     parser.add_argument("--device", default=None, help="auto | cpu | cuda (overrides trainer.device)")
-    parser.add_argument("--resume", nargs="?", const=True, default=False,
+    parser.add_argument("--resume", nargs="?", const=True, default=False, type=_resume_file,
                         help="continue from the latest checkpoint in trainer.out_dir, or from the given file")
     parser.add_argument("overrides", nargs="*", help="config overrides, e.g. trainer.max_steps=200")
+
+
+def _resume_file(value: str) -> str:
+    """``--resume``'s optional file. An override written right after it (``--resume data.kind=online``) would be
+    taken for the file and dropped from the overrides; refuse it by name instead."""
+    if "=" in value and not os.path.exists(value):
+        raise argparse.ArgumentTypeError(
+            f"expected a checkpoint file, got {value!r}, which looks like a config override: put --resume after "
+            "the overrides, or give the file")
+    return value
 
 
 def make_loss_fn(objective):
