@@ -63,24 +63,26 @@ def pair_log_offsets(depth: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tens
 def solve_log_scales(median: torch.Tensor, count: torch.Tensor, *, min_pixels: int) -> torch.Tensor:
     """Log scales ``t`` [V] (float64) with ``t_a - t_b = -median[a, b]`` in least squares over the pairs with at
     least ``min_pixels`` matches, each weighted by the square root of its count; mean 0 over the views in some
-    such pair, 0 for the others."""
-    device = median.device
-    median, count = median.double().cpu(), count.cpu()  # one [V, V] read each; the solve is tiny
+    such pair, 0 for the others.
+
+    Solved on the tensors' device without a host read: the normal equations of the weighted pairs are a graph
+    Laplacian ``L t = -(rowsum(W m) - colsum(W m))`` (``W`` the pair weights squared, i.e. the counts), to which
+    the gauge adds ``g l l^T`` (``l`` the linked views) and every unlinked view a 1 on its diagonal. The pair
+    residuals do not change when a constant is added to the linked views, so the gauge holds exactly at the
+    optimum whatever ``g``; a ridge of 1e-12 of the largest diagonal entry keeps a rig split into separate groups
+    solvable (each group's offset then the smallest that keeps the sum 0)."""
     v = median.shape[0]
-    pairs = [(a, b) for a in range(v) for b in range(v) if a != b and int(count[a, b]) >= min_pixels]
-    t = torch.zeros(v, dtype=torch.float64)
-    if not pairs:
-        return t.to(device)
-    linked = sorted({i for pair in pairs for i in pair})
-    A = torch.zeros(len(pairs) + 1, v, dtype=torch.float64)
-    y = torch.zeros(len(pairs) + 1, dtype=torch.float64)
-    for k, (a, b) in enumerate(pairs):
-        wk = float(count[a, b]) ** 0.5
-        A[k, a], A[k, b], y[k] = wk, -wk, -wk * float(median[a, b])
-    A[-1, linked] = float(count.max()) ** 0.5  # the gauge: sum of the linked views' t = 0
-    A = A[:, linked]
-    t[linked] = torch.linalg.lstsq(A, y[:, None]).solution[:, 0]
-    return t.to(device)
+    off_diagonal = ~torch.eye(v, dtype=torch.bool, device=median.device)
+    weight = torch.where((count >= min_pixels) & off_diagonal, count.double(), 0.0)  # [a, b]
+    wm = weight * median.double()
+    linked = ((weight > 0).any(0) | (weight > 0).any(1)).double()
+    laplacian = torch.diag(weight.sum(0) + weight.sum(1)) - weight - weight.T
+    gauge = weight.amax().clamp(min=1.0)
+    system = laplacian + gauge * linked[:, None] * linked[None, :] + torch.diag(1.0 - linked)
+    system = system + 1e-12 * system.diagonal().amax() * torch.eye(v, dtype=system.dtype, device=system.device)
+    rhs = -(wm.sum(1) - wm.sum(0))
+    t, _ = torch.linalg.solve_ex(system, rhs)  # SPD, no error check: no host read
+    return t * linked
 
 
 @torch.no_grad()

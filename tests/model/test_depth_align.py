@@ -108,6 +108,47 @@ def test_solve_log_scales_reads_the_sign_of_a_pair():
     assert torch.equal(solve_log_scales(median, count, min_pixels=2000), torch.zeros(3, dtype=torch.float64))
 
 
+def _lstsq_reference(median, count, min_pixels):
+    """The least squares of the docstring written out row by row, solved by numpy's SVD (minimum norm)."""
+    v = median.shape[0]
+    rows, rhs = [], []
+    for a in range(v):
+        for b in range(v):
+            if a != b and count[a, b] >= min_pixels:
+                w = float(count[a, b]) ** 0.5
+                row = np.zeros(v)
+                row[a], row[b] = w, -w
+                rows.append(row)
+                rhs.append(-w * float(median[a, b]))
+    linked = sorted({i for r in rows for i in np.flatnonzero(r)})
+    gauge = np.zeros(v)
+    gauge[linked] = 1e3
+    A = np.array(rows + [gauge])[:, linked]
+    t = np.zeros(v)
+    t[linked] = np.linalg.lstsq(A, np.array(rhs + [0.0]), rcond=None)[0]
+    return t
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_solve_log_scales_matches_a_row_by_row_least_squares(split):
+    """Inconsistent pair medians (noise), one view without enough matches; with ``split`` the rig falls into two
+    groups with no pair between them (the minimum-norm answer, as numpy's SVD gives)."""
+    g = torch.Generator().manual_seed(3)
+    v = 6
+    median = torch.randn(v, v, generator=g, dtype=torch.float64) * 0.05
+    count = torch.randint(150, 3000, (v, v), generator=g)
+    count[5, :] = count[:, 5] = 40  # view 5: below min_pixels everywhere
+    if split:
+        for a in (0, 1):
+            for b in (2, 3, 4):
+                count[a, b] = count[b, a] = 0
+    t = solve_log_scales(median, count, min_pixels=100)
+    ref = _lstsq_reference(median.numpy(), count.numpy(), 100)
+    assert t.dtype == torch.float64 and t[5] == 0
+    np.testing.assert_allclose(t.numpy(), ref, atol=1e-6 if split else 1e-9)  # split: a ridge picks the offset
+    assert np.abs(ref).max() > 0.01  # not passed by returning zeros
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"depth_range": (5.0, 1.0)}, "depth_range"),
     ({"stride": 0}, "stride"),
