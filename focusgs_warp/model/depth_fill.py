@@ -48,7 +48,6 @@ def fill_depth_holes(depth: torch.Tensor, valid: torch.Tensor | None = None) -> 
     return torch.where(valid | ~has_any, depth, out)
 
 
-
 def window_range(depth: torch.Tensor, valid: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Min and max of ``depth`` [V, H, W] over each pixel's k x k window, over ``valid`` pixels only (a pixel
     whose window holds no valid pixel keeps its own depth)."""
