@@ -10,8 +10,9 @@ b() { timeout "$1" python3 -m focusgs_warp.cli bench model "${@:2}" 2>&1 | grep 
 b 150 --rows pixel_baseline,focusgs --precision bf16 --repeats 5 --train-step --out $OUT/model_paper.json
 b 250 --rows pixel_baseline,focusgs --precision bf16 --repeats 5 --warmup 3 --train-step --set pixel.compile=inductor \
   --tag compile --out $OUT/model_paper_compile.json
-# The compiled U-Net with the fused attention kernels (sampler=warp + key_points=warp; 1.31x on completion and
-# 1.27x on the train step at the gpu scale, H200 2026-12-21): FocusGS only, the paper preset has not run them yet.
+# Since 2026-12-25 the paper preset runs the fused attention kernels (sampler=warp + key_points=warp: completion
+# 51.7 -> 35.7 ms at this preset, H200, eager bf16 inference), so the two rows above have them; this one is the torch
+# path under the same compiled U-Net, the baseline for the train step, which has not run with them at this preset.
 b 190 --rows focusgs --precision bf16 --repeats 5 --warmup 3 --train-step --set pixel.compile=inductor \
-  --set completion.attention.sampler=warp --set completion.attention.key_points=warp --tag compile_fused \
-  --out $OUT/model_paper_compile_fused.json
+  --set completion.attention.sampler=torch --set completion.attention.key_points=torch --tag compile_torch_attention \
+  --out $OUT/model_paper_compile_torch_attention.json

@@ -11,6 +11,7 @@ import yaml
 from focusgs_warp import paper
 from focusgs_warp.config import ConfigError, from_dict, merge, to_dict
 from focusgs_warp.configs import CONFIG_DIR, ROWS, SCALES
+from focusgs_warp.model.deformable_attention import KeyPointBackend, Sampler
 from focusgs_warp.presets import compose, load_run_config, preset, run_preset, scaled_queries
 from focusgs_warp.train.resume import refused_changes
 from focusgs_warp.train.run import RunConfig, config_yaml, migrate_run_config
@@ -59,6 +60,15 @@ def test_every_row_composes_and_loads_at_every_scale(scale):
             assert cfg.model.completion.n_queries == scaled_queries(paper.N_QUERIES, *cfg.data.resolution)
     assert run_preset("focusgs", "paper").model.completion.n_queries == paper.N_QUERIES
     assert run_preset("focusgs", "paper").data.resolution == paper.RESOLUTION
+
+
+@pytest.mark.parametrize("scale, fused", [("paper", True), ("gpu", True), ("cpu", False), ("tiny", False)])
+def test_the_fused_attention_is_the_default_where_it_was_measured_faster(scale, fused):
+    """The Warp sampler and key points at the paper and gpu scales (timed faster on GPUs, 2026-12-21 / 12-25); the
+    torch path at the CPU scales, where the two take the same time and the tests' references are torch."""
+    attention = run_preset("focusgs", scale).model.completion.attention
+    assert attention.sampler is (Sampler.WARP if fused else Sampler.TORCH)
+    assert attention.key_points is (KeyPointBackend.WARP if fused else KeyPointBackend.TORCH)
 
 
 def test_a_written_config_loads_back_as_a_whole_file(tmp_path):

@@ -11,6 +11,14 @@ model:
     # over the views at the two coarse ones, where it is cheap (chosen from the cost arithmetic, not yet timed:
     # README, "Speed work").
     attn_scopes: [view, view, joint, joint]
+  completion:
+    attention:
+      # The fused attention kernels (sampler and key points in Warp; the same sums as the torch path, tested
+      # against it): completion 51.7 -> 35.7 ms at this preset (bf16, inference, H200, 2026-12-25) and the
+      # gpu scale's train step 1.27x faster (docs/results/gpu_h200.md). This preset's train step with them is not
+      # measured yet.
+      sampler: warp
+      key_points: warp
 loss:
   lpips_required: true  # the paper's objective has LPIPS: missing VGG weights are an error, not a dropped term
 trainer:
