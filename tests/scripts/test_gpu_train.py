@@ -64,3 +64,17 @@ def test_train_two_refuses_two_runs_of_one_name(tmp_path):
                          cwd=ROOT, capture_output=True, text=True, timeout=60, env={**os.environ, "OUT": str(tmp_path)})
     assert out.returncode == 2 and "distinct names" in out.stdout, out.stdout + out.stderr
     assert list(tmp_path.iterdir()) == []  # nothing was started
+
+
+def test_train_two_resumes_only_from_a_named_work_folder_that_holds_the_row(tmp_path):
+    """RESUME_A continues ROW_A in the first call's WORK: without WORK, or with a WORK that holds no checkpoints of
+    ROW_A, it stops before anything starts."""
+    env = {**os.environ, "OUT": str(tmp_path / "out"), "RESUME_A": "1"}
+    cmd = ["bash", "scripts/gpu/train_two.sh", "10", "1", "focusgs", "pixel_baseline"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 2 and "RESUME_A needs WORK" in out.stdout, out.stdout + out.stderr
+    work = tmp_path / "work"
+    _earlier_run(work, row="pixel_baseline")  # the other row's run is there, ROW_A's is not
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, env={**env, "WORK": str(work)})
+    assert out.returncode == 2 and "no checkpoints of focusgs" in out.stdout, out.stdout + out.stderr
+    assert not (tmp_path / "out").exists() and sorted(os.listdir(work)) == ["pixel_baseline"]  # nothing started
