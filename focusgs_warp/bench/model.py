@@ -125,13 +125,18 @@ def bench_inference(model, sample, precision: str, device, warmup: int, repeats:
             return model(sample)
 
     g = recon.gaussians
-    recon_t = time_median_ms(reconstruct, device=device, warmup=1, repeats=repeats)
-    render_t = time_median_ms(lambda: render(g, sample.targets, sky=recon.sky), device=device, warmup=1, repeats=repeats)
-    total_t = time_median_ms(lambda: _infer_once(model, sample, precision), device=device, warmup=1, repeats=repeats)
+    # The end-to-end timers, each after its own warm-up; their min and max go to the JSON beside the medians (on a
+    # noisy GPU host, 2026-12-25, these medians scattered 52-85 ms across runs while the stage medians agreed).
+    warm = max(1, warmup)
+    ends = {"reconstruction": time_median_ms(reconstruct, device=device, warmup=warm, repeats=repeats),
+            "render_18": time_median_ms(lambda: render(g, sample.targets, sky=recon.sky), device=device, warmup=warm,
+                                        repeats=repeats),
+            "total": time_median_ms(lambda: _infer_once(model, sample, precision), device=device, warmup=warm,
+                                    repeats=repeats)}
     counts = recon.counts()
-    return dict(stages=timer.medians(), reconstruction_ms=recon_t["median_ms"], render_18_ms=render_t["median_ms"],
-                total_ms=total_t["median_ms"], gaussians=counts["total"], base=counts["base"],
-                extra=counts["completion"] + counts["volume"])
+    spread = {f"{name}_{k}_ms": t[f"{k}_ms"] for name, t in ends.items() for k in ("min", "max")}
+    return dict(stages=timer.medians(), **{f"{name}_ms": t["median_ms"] for name, t in ends.items()}, **spread,
+                gaussians=counts["total"], base=counts["base"], extra=counts["completion"] + counts["volume"])
 
 
 def floor_stages(model, sample, precision: str, card: str) -> dict:
