@@ -26,18 +26,15 @@ if [ -n "${RESUME_A:-}" ] && [ ! -d "${WORK}/$a/checkpoints" ]; then
 fi
 work=${WORK:-$(mktemp -d /tmp/focusgs_run.XXXX)}; mkdir -p "$work"; echo "train_two: work folder $work"
 keep="trainer.checkpoint_every=100 trainer.keep_checkpoints=null"  # every 100 steps, for the equal-step eval
-if [ -n "${RESUME_A:-}" ]; then
-  python3 scripts/gpu_train.py --row $ra --name $a --work $work --out $OUT/$a --minutes $minutes --bf16-check \
-    --resume trainer.max_steps=$steps $keep ${EXTRA:-} ${EXTRA_A:-} > $work/$a.out 2>&1
-  rows="$a"
-else
-  python3 scripts/gpu_train.py --row $ra --name $a --work $work --out $OUT/$a --minutes $minutes --bf16-check \
-    trainer.max_steps=$steps $keep ${EXTRA:-} ${EXTRA_A:-} > $work/$a.out 2>&1 &
+resume=${RESUME_A:+--resume}; rows="$a"
+python3 scripts/gpu_train.py --row $ra --name $a --work $work --out $OUT/$a --minutes $minutes --bf16-check $resume \
+  trainer.max_steps=$steps $keep ${EXTRA:-} ${EXTRA_A:-} > $work/$a.out 2>&1 &
+if [ -z "$resume" ]; then  # ROW_B trains in the first call only
   python3 scripts/gpu_train.py --row $rb --name $b --work $work --out $OUT/$b --minutes $minutes --no-weights \
     trainer.max_steps=$steps $keep ${EXTRA:-} > $work/$b.out 2>&1 &
-  wait
   rows="$a $b"
 fi
+wait
 tail -n 5 $work/$a.out $work/$b.out; tail -n 3 $work/*.log
 python3 scripts/equal_steps.py --work $work --rows $a,$b --out $OUT/equal_steps.json 2>&1 | grep -v -i warn | tail -n 3
 python3 -c "
